@@ -1,0 +1,37 @@
+"""The one place Taichi is initialised (design.md principle 2).
+
+`init` is idempotent for the same arch so that tests, the CLI and tools can all
+call it; asking for a different arch after the first call is an error, because
+Taichi invalidates every ndarray on re-initialisation.
+"""
+
+from __future__ import annotations
+
+import taichi as ti
+
+ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")
+
+_active_arch: str | None = None
+
+
+def init(arch: str = "cpu") -> str:
+    """Initialise Taichi once; return the arch name in use."""
+    global _active_arch
+    if arch not in ARCHES:
+        raise ValueError(f"arch must be one of {ARCHES}, got {arch!r}")
+    if _active_arch is not None:
+        if arch != _active_arch:
+            raise RuntimeError(f"Taichi already initialised on {_active_arch!r}; cannot switch to {arch!r}")
+        return _active_arch
+    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "vulkan": ti.vulkan, "metal": ti.metal}[arch]
+    # f64 throughout: DEM overlaps are ~1e-6 of positions, and bitwise
+    # determinism is easier to reason about without mixed precision.
+    ti.init(arch=ti_arch, default_fp=ti.f64, default_ip=ti.i32, random_seed=0,
+            log_level=ti.WARN, offline_cache=True)
+    _active_arch = arch
+    return arch
+
+
+def active_arch() -> str | None:
+    """The arch passed to `init`, or None before it."""
+    return _active_arch
