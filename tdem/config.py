@@ -1,0 +1,357 @@
+"""Run configuration: TOML loaded into frozen, validated dataclasses.
+
+No Taichi here, so a bad config is reported before any kernel compiles.
+Every problem is collected and reported at once, each naming its key path
+(``contact.ball_ball.fric: must be >= 0, got -0.1``).
+
+Each field's ``metadata`` holds its checks: ``min``/``max`` (inclusive),
+``gt``/``lt`` (exclusive), ``choices``, ``length`` for vectors, and ``doc``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+Vec3 = tuple[float, float, float]
+
+
+class ConfigError(Exception):
+    """A config failed validation; ``problems`` lists one message per key."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        super().__init__("invalid config:\n" + "\n".join(f"  {p}" for p in problems))
+
+
+def _f(default: Any = dataclasses.MISSING, **checks: Any) -> Any:
+    """A dataclass field with validation metadata."""
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for defaults")
+    return field(default=default, metadata=checks)
+
+
+# ----------------------------------------------------------------------------
+# Sections
+
+
+@dataclass(frozen=True, kw_only=True)
+class SimulationConfig:
+    """Time stepping and where it runs."""
+
+    dt: float = _f(1.0e-6, gt=0.0, doc="time step [s]")
+    gravity: Vec3 = _f((0.0, 0.0, -9.81), doc="gravitational acceleration [m/s^2]")
+    arch: str = _f("cpu", choices=("cpu", "cuda", "gpu", "vulkan", "metal"))
+    seed: int = _f(0, min=0, doc="seed for every random choice of the run")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DampingConfig:
+    """PFC local (non-viscous) damping, per degree of freedom."""
+
+    local: float = _f(0.7, min=0.0, lt=1.0, doc="local damping coefficient alpha [-]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ContactFamilyConfig:
+    """Parameters of one PFC rrlinear contact family (deformability method)."""
+
+    emod: float = _f(gt=0.0, doc="effective modulus E* [Pa]")
+    kratio: float = _f(1.0, gt=0.0, doc="normal-to-shear stiffness ratio kn/ks [-]")
+    fric: float = _f(0.5, min=0.0, doc="friction coefficient [-]")
+    rr_fric: float = _f(0.0, min=0.0, doc="rolling resistance coefficient [-]")
+    dp_nratio: float = _f(0.2, min=0.0, lt=1.0, doc="normal critical damping ratio [-]")
+    dp_sratio: float = _f(0.2, min=0.0, lt=1.0, doc="shear critical damping ratio [-]")
+    dp_mode: int = _f(0, choices=(0, 1, 2, 3), doc="PFC dp_mode")
+
+
+def _family(emod: float, fric: float, rr_fric: float) -> Any:
+    return field(default_factory=lambda: ContactFamilyConfig(emod=emod, fric=fric, rr_fric=rr_fric))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ContactConfig:
+    """The three contact families of the paper's Table 1 (defaults)."""
+
+    ball_ball: ContactFamilyConfig = _family(1.5e7, 0.6, 0.2)
+    ball_facet: ContactFamilyConfig = _family(4.0e7, 0.9, 0.2)
+    ball_pebble: ContactFamilyConfig = _family(4.0e7, 0.1, 0.1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class NeighborConfig:
+    """Verlet list settings."""
+
+    skin: float = _f(0.0, min=0.0, doc="Verlet skin [m]; 0 picks 0.2 x the smallest ball radius")
+    slots: int = _f(0, min=0, doc="initial neighbour slots per ball; 0 derives it (it grows on overflow)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BallConfig:
+    """One explicitly listed ball."""
+
+    position: Vec3 = _f(doc="centre [m]")
+    radius: float = _f(gt=0.0, doc="radius [m]")
+    velocity: Vec3 = _f((0.0, 0.0, 0.0), doc="[m/s]")
+    angular_velocity: Vec3 = _f((0.0, 0.0, 0.0), doc="[rad/s]")
+    density: float = _f(2650.0, gt=0.0, doc="[kg/m^3]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FacetConfig:
+    """An infinite plane; balls live on the side its normal points to."""
+
+    name: str = _f(doc="unique name, e.g. floor or cap_top")
+    point: Vec3 = _f(doc="a point on the plane [m]")
+    normal: Vec3 = _f(doc="normal pointing into the domain (normalised on load)")
+    velocity: Vec3 = _f((0.0, 0.0, 0.0), doc="translation velocity [m/s]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CycleStage:
+    """Plain time stepping for a fixed number of steps."""
+
+    kind: str = _f("cycle", choices=("cycle",))
+    name: str = _f("", doc="stage label; defaults to kind")
+    steps: int = _f(gt=0, doc="number of steps")
+    record_every: int = _f(100, gt=0, doc="steps between records")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputConfig:
+    """What is written to DIR/results.h5."""
+
+    trajectory: bool = _f(True, doc="record positions/velocities/spins of listed balls at each record")
+    snapshot_every: int = _f(0, min=0, doc="steps between /snapshots groups; 0 = only at stage ends")
+
+
+STAGE_KINDS: dict[str, type] = {"cycle": CycleStage}
+StageConfig = CycleStage
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """A whole run."""
+
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    damping: DampingConfig = field(default_factory=DampingConfig)
+    contact: ContactConfig = field(default_factory=ContactConfig)
+    neighbors: NeighborConfig = field(default_factory=NeighborConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    balls: tuple[BallConfig, ...] = ()
+    facets: tuple[FacetConfig, ...] = ()
+    stages: tuple[StageConfig, ...] = ()
+    source_text: str = field(default="", metadata={"internal": True})
+
+
+# ----------------------------------------------------------------------------
+# Building and validation
+
+
+def _type_name(tp: Any) -> str:
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(tp, str(tp))
+
+
+def _check_scalar(tp: type, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            problems.append(f"{path}: must be a number, got {value!r}")
+            return None
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            problems.append(f"{path}: must be finite, got {value!r}")
+            return None
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            problems.append(f"{path}: must be an integer, got {value!r}")
+            return None
+    elif tp is bool:
+        if not isinstance(value, bool):
+            problems.append(f"{path}: must be true or false, got {value!r}")
+            return None
+    elif tp is str:
+        if not isinstance(value, str):
+            problems.append(f"{path}: must be a string, got {value!r}")
+            return None
+    if "choices" in meta and value not in meta["choices"]:
+        problems.append(f"{path}: must be one of {list(meta['choices'])}, got {value!r}")
+        return None
+    for key, ok, word in (("min", lambda v, b: v >= b, ">="), ("max", lambda v, b: v <= b, "<="),
+                          ("gt", lambda v, b: v > b, ">"), ("lt", lambda v, b: v < b, "<")):
+        if key in meta and not ok(value, meta[key]):
+            problems.append(f"{path}: must be {word} {meta[key]}, got {value!r}")
+            return None
+    return value
+
+
+def _build_value(tp: Any, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return None if value is None else _build_value(inner[0], value, path, meta, problems)
+    if dataclasses.is_dataclass(tp):
+        return build(tp, value, path, problems)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list):
+            problems.append(f"{path}: must be a list, got {value!r}")
+            return None
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = [_build_item(args[0], v, f"{path}[{i}]", meta, problems) for i, v in enumerate(value)]
+            return tuple(items)
+        if len(value) != len(args):
+            problems.append(f"{path}: must have {len(args)} entries, got {len(value)}")
+            return None
+        return tuple(_check_scalar(a, v, f"{path}[{i}]", {}, problems) for i, (a, v) in enumerate(zip(args, value)))
+    return _check_scalar(tp, value, path, meta, problems)
+
+
+def _build_item(tp: Any, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
+    if tp is StageConfig or tp in STAGE_KINDS.values():
+        kind = value.get("kind") if isinstance(value, dict) else None
+        if kind not in STAGE_KINDS:
+            problems.append(f"{path}.kind: must be one of {list(STAGE_KINDS)}, got {kind!r}")
+            return None
+        tp = STAGE_KINDS[kind]
+    return _build_value(tp, value, path, meta, problems)
+
+
+def build(cls: type, raw: Any, path: str, problems: list[str]) -> Any:
+    """Build dataclass ``cls`` from a TOML table, appending problems."""
+    if not isinstance(raw, dict):
+        problems.append(f"{path or '<root>'}: must be a table, got {raw!r}")
+        return None
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    for key in raw:
+        if key not in known:
+            problems.append(f"{_join(path, key)}: unknown key (known: {', '.join(known)})")
+    before = len(problems)
+    values: dict[str, Any] = {}
+    for name, f in known.items():
+        key_path = _join(path, name)
+        if name not in raw:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                problems.append(f"{key_path}: required value is missing")
+            continue
+        values[name] = _build_value(hints[name], raw[name], key_path, dict(f.metadata), problems)
+    if len(problems) > before:
+        return None
+    return cls(**values)
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _check_whole(config: Config, problems: list[str]) -> None:
+    """Checks that span several keys."""
+    names = [f.name for f in config.facets]
+    for i, name in enumerate(names):
+        if names.index(name) != i:
+            problems.append(f"facets[{i}].name: duplicate facet name {name!r}")
+    for i, facet in enumerate(config.facets):
+        if sum(c * c for c in facet.normal) == 0.0:
+            problems.append(f"facets[{i}].normal: must be non-zero")
+    if not config.stages:
+        problems.append("stages: at least one [[stages]] entry is required")
+
+
+def _normalised(config: Config) -> Config:
+    facets = []
+    for facet in config.facets:
+        length = sum(c * c for c in facet.normal) ** 0.5
+        facets.append(dataclasses.replace(facet, normal=tuple(c / length for c in facet.normal)))
+    return dataclasses.replace(config, facets=tuple(facets))
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``key.path=value`` (value in TOML syntax, bare words as strings)."""
+    if "=" not in text:
+        raise ConfigError([f"--set {text}: expected key=value"])
+    key, value_text = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {value_text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = value_text
+    return key.strip().split("."), value
+
+
+def apply_override(raw: dict, keys: list[str], value: Any) -> None:
+    """Set ``raw[k0][k1]... = value``; numeric keys index arrays of tables."""
+    node: Any = raw
+    for i, key in enumerate(keys[:-1]):
+        nxt = keys[i + 1]
+        if isinstance(node, list):
+            node = node[int(key)]
+            continue
+        node = node.setdefault(key, [] if nxt.isdigit() else {})
+    last = keys[-1]
+    if isinstance(node, list):
+        node[int(last)] = value
+    else:
+        node[last] = value
+
+
+def load_text(text: str, overrides: tuple[str, ...] = ()) -> Config:
+    """Parse and validate TOML text; raise ConfigError listing every problem."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError([f"<toml>: {err}"]) from None
+    for item in overrides:
+        keys, value = parse_override(item)
+        try:
+            apply_override(raw, keys, value)
+        except (IndexError, ValueError, TypeError, AttributeError):
+            raise ConfigError([f"{'.'.join(keys)}: --set cannot address this key"]) from None
+    problems: list[str] = []
+    config = build(Config, raw, "", problems)
+    if config is not None:
+        _check_whole(config, problems)
+    if problems:
+        raise ConfigError(problems)
+    if overrides:
+        text = to_toml(raw)
+    return dataclasses.replace(_normalised(config), source_text=text)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return str(value)
+
+
+def to_toml(raw: dict, prefix: str = "") -> str:
+    """Write a parsed TOML document back as text (the config as run, with overrides)."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in raw.items()
+             if not isinstance(v, dict) and not (isinstance(v, list) and v and isinstance(v[0], dict))]
+    for key, value in raw.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            lines += ["", f"[{name}]", to_toml(value, name + ".")]
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            for item in value:
+                lines += ["", f"[[{name}]]", to_toml(item, name + ".")]
+    return "\n".join(lines).strip() + "\n"
+
+
+def load(path: str | Path, overrides: tuple[str, ...] = ()) -> Config:
+    """Load a TOML config file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError([f"<file>: cannot read {path}: {err.strerror}"]) from None
+    return load_text(text, overrides)

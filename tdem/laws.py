@@ -1,0 +1,155 @@
+"""Contact laws as pure Taichi functions (design.md principle 3).
+
+A law takes geometry, relative motion, per-contact constants and history and
+returns force, moment and the new history. It indexes no field, so a single
+contact can be checked against closed-form results (tests/test_laws.py).
+
+Sign convention (pfc_formulas.md, Notation): the contact normal ``n`` points
+from piece 1 to piece 2; the returned force and moment act on piece 2, and
+their negatives on piece 1. Relative motion is that of piece 2 with respect to
+piece 1 at the contact point.
+"""
+
+
+import math
+
+import taichi as ti
+
+vec3 = ti.math.vec3
+
+# Per-contact constants, computed once per pair (kn, ks, damping, limits).
+ContactConstants = ti.types.struct(
+    kn=ti.f64,  # normal stiffness [N/m]
+    ks=ti.f64,  # shear stiffness [N/m]
+    cn=ti.f64,  # normal dashpot coefficient [N s/m]
+    cs=ti.f64,  # shear dashpot coefficient [N s/m]
+    fric=ti.f64,  # Coulomb friction coefficient [-]
+    kr=ti.f64,  # rolling stiffness [N m/rad]
+    rr_limit=ti.f64,  # rolling moment limit per unit spring normal force, mu_r * Rbar [m]
+    dp_mode=ti.i32,  # PFC dp_mode 0..3
+)
+
+# What the law returns: load on piece 2 and the new history.
+ContactResult = ti.types.struct(
+    force=vec3,  # total contact force on piece 2 [N]
+    moment=vec3,  # rolling-resistance moment on piece 2 [N m]
+    shear_spring=vec3,  # new linear shear force (history) [N]
+    roll_moment=vec3,  # new rolling moment (history) [N m]
+    normal_spring=ti.f64,  # linear normal force F_n^l >= 0 [N]
+    sliding=ti.i32,  # 1 when the Coulomb limit was reached this step
+)
+
+
+# Family parameter columns of Model.family_params (one row per contact family).
+EMOD, KRATIO, FRIC, RR_FRIC, DP_NRATIO, DP_SRATIO, DP_MODE = range(7)
+FAMILY_PARAM_COUNT = 7
+
+
+@ti.func
+def rrlinear_constants(params: ti.template(), family: ti.i32, radius_1: ti.f64, radius_2: ti.f64,
+                       mass_1: ti.f64, mass_2: ti.f64) -> ContactConstants:
+    """Deformability method and rrlinear constants for one pair.
+
+    ``radius_1 <= 0`` marks piece 1 as a facet (zero curvature) and
+    ``mass_1 <= 0`` as infinitely heavy. pfc_formulas.md section 2:
+    kn = pi E r_min^2 / L with L the sum of the curved radii; ks = kn/kratio;
+    section 1: c = 2 beta sqrt(m_c k), kr = ks Rbar^2, limit mu_r Rbar F_n.
+    """
+    emod = params[family, EMOD]
+    r_min = radius_2
+    length = radius_2
+    rbar = radius_2
+    if radius_1 > 0.0:
+        r_min = ti.min(radius_1, radius_2)
+        length = radius_1 + radius_2
+        rbar = radius_1 * radius_2 / (radius_1 + radius_2)
+    m_c = mass_2
+    if mass_1 > 0.0:
+        m_c = mass_1 * mass_2 / (mass_1 + mass_2)
+    kn = math.pi * emod * r_min * r_min / length
+    ks = kn / params[family, KRATIO]
+    return ContactConstants(
+        kn=kn,
+        ks=ks,
+        cn=2.0 * params[family, DP_NRATIO] * ti.sqrt(m_c * kn),
+        cs=2.0 * params[family, DP_SRATIO] * ti.sqrt(m_c * ks),
+        fric=params[family, FRIC],
+        kr=ks * rbar * rbar,
+        rr_limit=params[family, RR_FRIC] * rbar,
+        dp_mode=ti.cast(params[family, DP_MODE], ti.i32),
+    )
+
+
+@ti.func
+def carry_into_plane(stored: vec3, normal: vec3, twist_angle: ti.f64) -> vec3:
+    """Rotate a stored tangential vector into the current contact plane.
+
+    The contact plane turns with the normal and spins with the pair's mean
+    spin about it; projecting onto the new plane and restoring the magnitude
+    approximates the first, a small rotation by ``twist_angle`` about the normal
+    the second (the rigid-rotation update of PFC / Yade ScGeom).
+    """
+    magnitude = stored.norm()
+    carried = stored - stored.dot(normal) * normal
+    carried = carried + twist_angle * normal.cross(carried)
+    carried_norm = carried.norm()
+    result = vec3(0.0)
+    if carried_norm > 0.0:
+        result = carried * (magnitude / carried_norm)
+    return result
+
+
+@ti.func
+def rrlinear(c: ContactConstants, overlap: ti.f64, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
+             mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: ti.f64) -> ContactResult:
+    """PFC linear rolling-resistance law (rrlinear, lin_mode 0) for one step.
+
+    overlap [m] > 0 in contact; normal: unit, piece 1 -> piece 2; rel_velocity
+    [m/s]: velocity of piece 2 relative to piece 1 at the contact point;
+    rel_spin [rad/s]: spin of piece 2 minus piece 1; mean_spin [rad/s]: mean
+    spin of the two pieces (turns the contact plane); shear_old, roll_old:
+    history from the previous step; was_active: 1 if in contact last step.
+    pfc_formulas.md section 1.
+    """
+    normal_speed = rel_velocity.dot(normal)  # > 0 separating
+    shear_velocity = rel_velocity - normal_speed * normal
+    twist_angle = mean_spin.dot(normal) * dt
+
+    # First step of a new contact: only the fraction of the step spent in
+    # contact loads the shear spring (PFC's c_a = -delta / d_delta_n).
+    active_fraction = 1.0
+    approach = -normal_speed * dt
+    if was_active == 0 and approach > 0.0:
+        active_fraction = ti.min(1.0, overlap / approach)
+
+    normal_spring = c.kn * overlap
+    normal_damping = -c.cn * normal_speed
+    if (c.dp_mode == 1 or c.dp_mode == 3) and normal_spring + normal_damping < 0.0:
+        normal_damping = -normal_spring  # no tension from the dashpot
+
+    shear_spring = carry_into_plane(shear_old, normal, twist_angle)
+    shear_spring -= c.ks * shear_velocity * dt * active_fraction
+    sliding = 0
+    shear_limit = c.fric * normal_spring
+    shear_norm = shear_spring.norm()
+    if shear_norm > shear_limit:
+        sliding = 1
+        shear_spring *= shear_limit / shear_norm
+    shear_damping = -c.cs * shear_velocity
+    if sliding == 1 and c.dp_mode >= 2:
+        shear_damping = vec3(0.0)
+
+    # Rolling: only the bend part of the relative rotation loads the spring;
+    # twist carries no stiffness (rrlinear), no rolling dashpot.
+    rel_rotation = rel_spin * dt
+    bend = rel_rotation - rel_rotation.dot(normal) * normal
+    roll_moment = carry_into_plane(roll_old, normal, twist_angle)
+    roll_moment -= c.kr * bend
+    roll_limit = c.rr_limit * normal_spring
+    roll_norm = roll_moment.norm()
+    if roll_norm > roll_limit:
+        roll_moment *= roll_limit / roll_norm
+
+    force = (normal_spring + normal_damping) * normal + shear_spring + shear_damping
+    return ContactResult(force=force, moment=roll_moment, shear_spring=shear_spring,
+                         roll_moment=roll_moment, normal_spring=normal_spring, sliding=sliding)

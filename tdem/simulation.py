@@ -1,0 +1,103 @@
+"""The time stepper: neighbours (when the skin is used up) -> contacts -> integrate.
+
+Two kernel launches a step and no host round-trip: the rebuild check reads
+the device's displacement record only every few steps, as many as the fastest
+particle allows (it may use at most a quarter of the remaining half-skin a step
+at twice its last speed), never more than MAX_CHECK_INTERVAL.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from . import contacts, integrate, neighbors
+from .config import Config
+from .model import Model, build_model
+from .state import Control, State
+
+MAX_CHECK_INTERVAL = 20
+
+
+class Simulation:
+    """Advances a State under a Model and a Control."""
+
+    def __init__(self, model: Model, state: State, control: Control):
+        self.model = model
+        self.state = state
+        self.control = control
+        self.search = neighbors.NeighborSearch(model.particle_count, float(model.radius.max()), model.skin)
+        self._gravity = tuple(float(g) for g in model.gravity)
+        self._facet_load = ti.Vector.ndarray(3, ti.f64, shape=max(model.facet_count, 1))
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return self.state.step * self.model.dt
+
+    def rebuild(self) -> None:
+        """Rebuild the neighbour list now, carrying contact history across."""
+        s, m = self.state, self.model
+        s.slots, s.reverse = self.search.rebuild(s.position, m.d_radius, m.ball_count, s.slots, s.reverse)
+        integrate.copy_vec3(s.position, s.reference_position, m.particle_count)
+        s.needs_rebuild = False
+
+    def _check_neighbors(self) -> None:
+        s, m = self.state, self.model
+        displacement, speed = s.motion.to_numpy()
+        if not (math.isfinite(displacement) and math.isfinite(speed)):
+            raise FloatingPointError("particle positions or velocities are not finite")
+        if s.needs_rebuild or displacement > 0.5 * m.skin:
+            self.rebuild()
+            displacement = 0.0
+        margin = 0.5 * m.skin - displacement
+        per_step = 2.0 * speed * m.dt
+        steps = MAX_CHECK_INTERVAL if per_step <= 0.0 else int(0.25 * margin / per_step)
+        s.steps_to_check = max(1, min(MAX_CHECK_INTERVAL, steps))
+        s.motion.fill(0.0)
+
+    def step(self, count: int = 1) -> None:
+        """Advance ``count`` steps."""
+        s, m, c = self.state, self.model, self.control
+        for _ in range(count):
+            if s.steps_to_check <= 0 or s.needs_rebuild:
+                self._check_neighbors()
+            slots = s.slots
+            contacts.compute_contacts(
+                s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_body, m.d_family_params,
+                m.ball_count, slots.count, slots.partner, slots.shear, slots.roll, slots.active,
+                slots.force, slots.torque, m.facet_count, s.facet_point, m.d_facet_normal,
+                c.d_facet_velocity, s.facet_shear, s.facet_roll, s.facet_active, s.facet_force,
+                s.ball_force, s.ball_torque, m.dt)
+            integrate.gather_and_integrate(
+                s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
+                s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
+                self._gravity, m.local_damping, m.dt, s.reference_position, s.motion,
+                m.facet_count, s.facet_point, c.d_facet_velocity)
+            s.steps_to_check -= 1
+            s.step += 1
+
+    def facet_loads(self) -> np.ndarray:
+        """(F, 3) f64 force the balls exert on each facet [N], from the last step."""
+        m = self.model
+        contacts.facet_loads(self.state.facet_force, m.ball_count, m.facet_count, self._facet_load)
+        return self._facet_load.to_numpy()[: m.facet_count]
+
+    def restore(self, arrays: dict[str, np.ndarray]) -> None:
+        """Load a state exported by State.to_arrays and continue from it exactly."""
+        self.state.load_arrays(arrays)
+        self.state.reverse = self.search.reverse_for(self.state.slots, self.state.reverse)
+
+
+
+def from_config(config: Config) -> Simulation:
+    """A simulation of the config's explicitly listed balls and facets."""
+    balls = config.balls
+    model = build_model(config, np.array([b.radius for b in balls]), np.array([b.density for b in balls]))
+    state = State(model, np.array([b.position for b in balls]), np.array([b.velocity for b in balls]),
+                  np.array([b.angular_velocity for b in balls]),
+                  np.array([f.point for f in config.facets]).reshape(-1, 3))
+    control = Control(np.array([f.velocity for f in config.facets]).reshape(-1, 3))
+    return Simulation(model, state, control)
