@@ -2,7 +2,8 @@
 
 For each ball i the kernel evaluates the law for its listed partners q > i,
 stores the force and moment on each partner in the slot (gathered later by
-tdem.integrate), and sums the reactions on i locally. Ball-facet contacts are
+tdem.integrate), and sums the reactions on i locally. Inactive slots hold
+zero load; they are written only when a contact breaks. Ball-facet contacts are
 evaluated in the same pass, their force kept per (ball, facet) so that facet
 loads are reduced deterministically. Per-contact constants come from
 laws.rrlinear_constants (a few flops; cheaper here than storing them).
@@ -62,7 +63,7 @@ def compute_contacts(position: V1, velocity: V1, spin: V1, radius: F1, mass: F1,
                 partner_torque[i, k] = arm_j.cross(r.force) + r.moment
                 force_sum -= r.force
                 torque_sum -= arm_i.cross(r.force) + r.moment
-            else:
+            elif active[i, k] == 1:  # contact broken: history and load go
                 shear[i, k] = vec3(0.0)
                 roll[i, k] = vec3(0.0)
                 active[i, k] = 0
@@ -84,7 +85,7 @@ def compute_contacts(position: V1, velocity: V1, spin: V1, radius: F1, mass: F1,
                 facet_force[i, f] = r.force
                 force_sum += r.force
                 torque_sum += arm.cross(r.force) + r.moment
-            else:
+            elif facet_active[i, f] == 1:
                 facet_shear[i, f] = vec3(0.0)
                 facet_roll[i, f] = vec3(0.0)
                 facet_active[i, f] = 0

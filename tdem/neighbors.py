@@ -130,10 +130,11 @@ def build_rows(position: V1, radius: F1, ball_count: ti.i32, skin: ti.f64,
                origin: vec3, cell_size: ti.f64, dims: ivec3, cell_start: I1, cell_particles: I1,
                old_count: I1, old_partner: I2, old_shear: V2, old_roll: V2, old_active: I2,
                new_count: I1, new_partner: I2, new_shear: V2, new_roll: V2, new_active: I2,
-               needed: I1):
+               new_force: V2, new_torque: V2, needed: I1):
     """Fill each ball's row with partners q > i within r_i + r_q + skin.
 
-    History is copied from the old row when the pair was already listed.
+    History is copied from the old row when the pair was already listed; the
+    slot load starts at zero (the contact kernel fills active slots).
     needed[0] receives the largest row length asked for (overflow check).
     """
     slots = new_partner.shape[1]
@@ -155,6 +156,8 @@ def build_rows(position: V1, radius: F1, ball_count: ti.i32, skin: ti.f64,
                             new_shear[i, n] = vec3(0.0)
                             new_roll[i, n] = vec3(0.0)
                             new_active[i, n] = 0
+                            new_force[i, n] = vec3(0.0)
+                            new_torque[i, n] = vec3(0.0)
                             for k in range(old_count[i]):
                                 if old_partner[i, k] == q:
                                     new_shear[i, n] = old_shear[i, k]
@@ -230,7 +233,8 @@ class NeighborSearch:
             self._needed.fill(0)
             build_rows(position, radius, ball_count, self.skin, o, cell_size, d, grid.cell_start,
                        grid.cell_particles, old.count, old.partner, old.shear, old.roll, old.active,
-                       new.count, new.partner, new.shear, new.roll, new.active, self._needed)
+                       new.count, new.partner, new.shear, new.roll, new.active, new.force, new.torque,
+                       self._needed)
             needed = int(self._needed.to_numpy()[0])
             if needed <= slots:
                 break

@@ -74,10 +74,36 @@ class Simulation:
             integrate.gather_and_integrate(
                 s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
                 s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
-                self._gravity, m.local_damping, m.dt, s.reference_position, s.motion,
+                self._gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
                 m.facet_count, s.facet_point, c.d_facet_velocity)
             s.steps_to_check -= 1
             s.step += 1
+
+    def scale_ball_radii(self, factor: float) -> None:
+        """Grow (or shrink) every ball by ``factor`` and zero velocities (radius expansion)."""
+        m, s = self.model, self.state
+        integrate.scale_radii_and_calm(m.d_radius, m.d_mass, m.d_inertia, m.ball_count, factor,
+                                       s.velocity, s.spin)
+        p = m.particle_count
+        m.radius, m.mass, m.inertia = (a.to_numpy()[:p] for a in (m.d_radius, m.d_mass, m.d_inertia))
+        self.search.min_cell = 2.0 * float(m.radius.max()) + m.skin
+        s.needs_rebuild = True
+
+    def unbalanced_force_ratio(self) -> float:
+        """Mean |unbalanced force| over mean |contact force| (PFC mech.ratio.avg analogue) [-]."""
+        b = self.model.ball_count
+        net = np.linalg.norm(self.state.net_force.to_numpy()[:b], axis=1).mean()
+        slots = self.state.slots
+        active = slots.active.to_numpy()[:b] == 1
+        forces = [np.linalg.norm(slots.force.to_numpy()[:b][active], axis=1)]
+        facet_active = self.state.facet_active.to_numpy()[:b] == 1
+        forces.append(np.linalg.norm(self.state.facet_force.to_numpy()[:b][facet_active], axis=1))
+        all_forces = np.concatenate(forces)
+        return float(net / all_forces.mean()) if all_forces.size and all_forces.mean() > 0 else math.inf
+
+    def contact_count(self) -> int:
+        """Active ball-ball and ball-pebble contacts."""
+        return int((self.state.slots.active.to_numpy()[: self.model.ball_count] == 1).sum())
 
     def facet_loads(self) -> np.ndarray:
         """(F, 3) f64 force the balls exert on each facet [N], from the last step."""

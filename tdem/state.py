@@ -39,6 +39,7 @@ class State:
     position, velocity, spin: (P,) vec3 f64 [m], [m/s] (mid-step), [rad/s].
     reference_position: (P,) vec3 f64, positions at the last neighbour rebuild.
     ball_force, ball_torque: (B,) vec3 f64 work arrays of the contact kernel.
+    net_force: (B,) vec3 f64 last undamped resultant on each ball incl. gravity [N].
     slots: the ball-ball/ball-pebble contact list; reverse: its partner index.
     facet_point: (F,) vec3 f64 current point of each plane [m].
     facet_shear, facet_roll, facet_force: (B, F) vec3 f64; facet_active: (B, F) i32.
@@ -58,6 +59,7 @@ class State:
         self.reference_position = _vec3(p, position)
         self.ball_force = _vec3(b)
         self.ball_torque = _vec3(b)
+        self.net_force = _vec3(b)
         self.facet_point = _vec3(f, facet_point)
         self.facet_shear = _table(b, f, ti.f64, True)
         self.facet_roll = _table(b, f, ti.f64, True)

@@ -1,0 +1,280 @@
+"""PNG frame sink, offline rendering of `results.h5` snapshots, and animations.
+
+`FrameWriter` renders frames during a run; `render_run` (behind `tdem render
+RUN_DIR`) renders the snapshots stored in a finished run's `results.h5`.
+File names are `<view>_<step:09d>.png` under `<dir>/frames/`, so they sort by
+step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import warnings
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from tdem.viz.frame import Frame
+
+VIEWS = ("cutaway", "forces")
+
+
+def rose_diagram(normal: np.ndarray, normal_force: np.ndarray, bin_width_deg: float = 10.0
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Contact-normal rose in the x-z plane (design.md: folded to [0, 180), 10 deg bins).
+
+    Each contact's orientation is atan2(n_z, n_x) of its normal projected onto
+    the x-z plane, folded to [0, 180) deg, so 90 deg is vertical. Contacts whose
+    normal has no x-z component (along y) have no orientation there and are
+    left out.
+
+    Args:
+        normal: (C, 3) float64 unit contact normals.
+        normal_force: (C,) float64 normal force magnitudes [N].
+        bin_width_deg: bin width [deg]; must divide 180.
+
+    Returns:
+        bin_deg: (B,) float64 bin centres [deg], B = 180 / bin_width_deg.
+        mean_force: (B,) float64 mean normal force of the contacts in each bin [N] (0 for an empty bin).
+        density: (B,) float64 fraction of the binned contacts in each bin (all 0 without contacts).
+    """
+    n_bins = int(round(180.0 / bin_width_deg))
+    if n_bins < 1 or not np.isclose(n_bins * bin_width_deg, 180.0):
+        raise ValueError(f"bin_width_deg must divide 180, got {bin_width_deg}")
+    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
+    normal_force = np.asarray(normal_force, dtype=np.float64).reshape(-1)
+    in_plane = np.hypot(normal[:, 0], normal[:, 2]) > 1e-12
+    angle = np.degrees(np.arctan2(normal[in_plane, 2], normal[in_plane, 0]))
+    # The modulo folds opposite normals together; `% n_bins` maps a rounding-induced 180.0 to bin 0.
+    index = np.floor(np.mod(angle, 180.0) / bin_width_deg).astype(np.int64) % n_bins
+    count = np.bincount(index, minlength=n_bins).astype(np.float64)
+    force_sum = np.bincount(index, weights=normal_force[in_plane], minlength=n_bins)
+    mean_force = np.divide(force_sum, count, out=np.zeros(n_bins), where=count > 0)
+    density = count / count.sum() if count.sum() > 0 else np.zeros(n_bins)
+    bin_deg = (np.arange(n_bins) + 0.5) * bin_width_deg
+    return bin_deg, mean_force, density
+
+
+# ----------------------------------------------------------------------------- results.h5 snapshots
+
+def _dataset(group, name: str, shape_tail: tuple[int, ...], dtype=np.float64, *, rows: int = 0) -> np.ndarray:
+    """Dataset `name` of `group` as an array, or zeros of shape (rows, *shape_tail) when it is absent."""
+    if name in group:
+        return np.asarray(group[name][()], dtype=dtype)
+    return np.zeros((rows, *shape_tail), dtype=dtype)
+
+
+def _text(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def snapshot_steps(h5) -> list[int]:
+    """Steps of the snapshots in an open `results.h5` (h5py.File), ascending."""
+    return sorted(int(name) for name in h5.get("snapshots", {}).keys())
+
+
+def _series_scalars(h5, step: int) -> dict[str, float]:
+    """The `/series` row recorded at `step` (or the latest before it) as {name: value}; {} if none."""
+    series = h5.get("series")
+    if series is None or "step" not in series:
+        return {}
+    steps = np.asarray(series["step"][()])
+    rows = np.nonzero(steps <= step)[0]
+    if rows.size == 0:
+        return {}
+    row = rows[-1]
+    scalars = {}
+    for name, data in series.items():
+        if name in ("step", "stage") or data.ndim != 1 or data.shape[0] != steps.shape[0]:
+            continue
+        scalars[name] = float(data[row])
+    return scalars
+
+
+def frame_from_snapshot(h5, step: int) -> Frame:
+    """Build the `Frame` of snapshot `/snapshots/<step>` of an open `results.h5` (h5py.File).
+
+    Contact segments join the centres of each `contact_pairs` row; the normal
+    force is |contact_force . contact_normal|; the rose comes from
+    `rose_diagram`; scalars are the `/series` row at (or just before) `step`.
+    Missing velocity or displacement datasets read as zeros, missing ring or
+    contact datasets as empty.
+    """
+    group = h5["snapshots"][str(step)]
+    attrs = group.attrs
+    position = np.asarray(group["position"][()], dtype=np.float64)
+    n = position.shape[0]
+    velocity = _dataset(group, "velocity", (3,), rows=n)
+    displacement = _dataset(group, "displacement", (3,), rows=n)
+    pairs = _dataset(group, "contact_pairs", (2,), dtype=np.int64)
+    force = _dataset(group, "contact_force", (3,))
+    normal = _dataset(group, "contact_normal", (3,))
+    normal_force = np.abs(np.einsum("ij,ij->i", force, normal))
+    bin_deg, mean_force, density = rose_diagram(normal, normal_force)
+    return Frame(
+        step=step, time=float(attrs["time"]), stage=_text(attrs["stage"]),
+        position=position, radius=np.asarray(group["radius"][()], dtype=np.float64),
+        displacement=displacement, velocity=velocity,
+        contact_segments=np.stack([position[pairs[:, 0]], position[pairs[:, 1]]], axis=1),
+        contact_force=normal_force,
+        ring_position=_dataset(group, "ring_position", (3,)),
+        ring_inner_radius=float(attrs["ring_inner_radius"]), ring_height=float(attrs["ring_height"]),
+        cap_top_z=float(attrs["cap_top_z"]), cap_bottom_position=np.asarray(attrs["cap_bottom_position"]),
+        specimen_radius=float(attrs["specimen_radius"]),
+        scalars=_series_scalars(h5, step),
+        rose_bin_deg=bin_deg, rose_mean_force=mean_force, rose_density=density,
+    )
+
+
+def iter_snapshot_frames(results_path: str | Path) -> Iterator[Frame]:
+    """Yield the `Frame` of every snapshot in `results_path`, in step order."""
+    import h5py
+
+    with h5py.File(results_path, "r") as h5:
+        for step in snapshot_steps(h5):
+            yield frame_from_snapshot(h5, step)
+
+
+# ----------------------------------------------------------------------------- PNG sink
+
+def frame_path(out_dir: str | Path, view: str, step: int) -> Path:
+    """`out_dir/frames/<view>_<step:09d>.png`."""
+    return Path(out_dir) / "frames" / f"{view}_{step:09d}.png"
+
+
+class FrameWriter:
+    """Sink that renders each written `Frame` to `out_dir/frames/<view>_<step:09d>.png`.
+
+    A frame is written when it is the first one or its step is at least
+    `every` steps after the last written one, so a caller may offer every
+    measurement. The camera is fixed at the first frame written (from its
+    specimen radius and height, unless `camera` is given) so that successive
+    frames line up in an animation.
+
+    Args:
+        out_dir: run directory; PNGs go to `out_dir/frames/`.
+        every: minimum step interval between written frames.
+        resolution: (width, height) [px].
+        views: any of "cutaway", "forces".
+        camera: a `Camera` with this resolution, or None to frame the specimen.
+        color_by: particle colouring of the cut-away view ("displacement", "velocity", "radius").
+    """
+
+    def __init__(self, out_dir: str | Path, every: int = 1, resolution: tuple[int, int] = (1280, 720),
+                 views: Sequence[str] = VIEWS, *, camera=None, color_by: str = "displacement"):
+        unknown = set(views) - set(VIEWS)
+        if unknown:
+            raise ValueError(f"unknown views {sorted(unknown)}; choose from {VIEWS}")
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        self.out_dir = Path(out_dir)
+        self.every = int(every)
+        self.resolution = (int(resolution[0]), int(resolution[1]))
+        self.views = tuple(views)
+        self.camera = camera
+        self.color_by = color_by
+        self.paths: dict[str, list[Path]] = {view: [] for view in self.views}
+        self._renderer = None
+        self._last_step: int | None = None
+
+    def write(self, frame: Frame) -> list[Path]:
+        """Render and save `frame` if it is due; return the PNG paths written (possibly none)."""
+        if self._last_step is not None and frame.step < self._last_step + self.every:
+            return []
+        from tdem.viz.render import Camera, Renderer, save_png
+
+        if self._renderer is None:
+            self._renderer = Renderer(*self.resolution)
+        if self.camera is None:
+            self.camera = Camera.for_specimen(frame.specimen_radius, max(frame.specimen_height, 1e-9),
+                                              resolution=self.resolution)
+        written = []
+        for view in self.views:
+            if view == "cutaway":
+                image = self._renderer.render_cutaway(frame, self.camera, color_by=self.color_by)
+            else:
+                image = self._renderer.render_forces(frame, self.camera)
+            path = save_png(frame_path(self.out_dir, view, frame.step), image)
+            self.paths[view].append(path)
+            written.append(path)
+        self._last_step = frame.step
+        return written
+
+    def close(self) -> None:
+        """Nothing to flush (each PNG is complete when written); present for the sink interface."""
+
+
+# ----------------------------------------------------------------------------- animation, offline render
+
+def _has_ffmpeg() -> bool:
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
+
+
+def assemble_animation(png_paths: Sequence[str | Path], out_path: str | Path, fps: float = 10.0) -> Path:
+    """Join PNG frames into an animation at `fps` frames per second; return the file written.
+
+    The format follows `out_path`'s suffix: ".gif" (Pillow, always available)
+    or ".mp4" (needs the optional imageio-ffmpeg; without it a warning is
+    issued and a GIF is written next to `out_path` instead).
+    """
+    import imageio.v3 as iio
+
+    if not png_paths:
+        raise ValueError("assemble_animation needs at least one frame")
+    out_path = Path(out_path)
+    if out_path.suffix.lower() == ".mp4" and not _has_ffmpeg():
+        warnings.warn(f"imageio-ffmpeg is not installed; writing {out_path.with_suffix('.gif')} instead of "
+                      f"{out_path}", RuntimeWarning, stacklevel=2)
+        out_path = out_path.with_suffix(".gif")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    frames = np.stack([iio.imread(p)[..., :3] for p in png_paths])
+    if out_path.suffix.lower() == ".mp4":
+        iio.imwrite(out_path, frames, plugin="FFMPEG", fps=fps)
+    else:
+        # Pillow takes the per-frame duration in milliseconds; loop=0 repeats forever.
+        iio.imwrite(out_path, frames, extension=".gif", plugin="pillow", duration=1000.0 / fps, loop=0)
+    return out_path
+
+
+@dataclasses.dataclass
+class RenderOutput:
+    """Files written by `render_run`: PNGs per view, in step order, and one animation per view."""
+
+    frames: dict[str, list[Path]]
+    animations: dict[str, Path]
+
+
+def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution: tuple[int, int] = (1280, 720),
+               animate: bool = True, fps: float = 10.0, color_by: str = "displacement") -> RenderOutput:
+    """Render every snapshot of `run_dir/results.h5` to `run_dir/frames/<view>_<step:09d>.png`.
+
+    One camera frames the tallest specimen over all snapshots, so the frames
+    line up. With `animate`, each view's frames are joined into
+    `run_dir/<view>.mp4` when imageio-ffmpeg is installed, else `run_dir/<view>.gif`.
+    """
+    import h5py
+
+    from tdem.viz.render import Camera
+
+    run_dir = Path(run_dir)
+    results = run_dir / "results.h5"
+    with h5py.File(results, "r") as h5:
+        steps = snapshot_steps(h5)
+        if not steps:
+            raise ValueError(f"{results} has no /snapshots")
+        attrs = [h5["snapshots"][str(s)].attrs for s in steps]
+        radius = max(float(a["specimen_radius"]) for a in attrs)
+        height = max(float(a["cap_top_z"]) - float(np.asarray(a["cap_bottom_position"])[2]) for a in attrs)
+    camera = Camera.for_specimen(radius, height, resolution=resolution)
+    # every=1: each stored snapshot is wanted, whatever the spacing of their steps.
+    writer = FrameWriter(run_dir, every=1, resolution=resolution, views=views, camera=camera, color_by=color_by)
+    for frame in iter_snapshot_frames(results):
+        writer.write(frame)
+    animations = {}
+    if animate:
+        suffix = ".mp4" if _has_ffmpeg() else ".gif"
+        for view, paths in writer.paths.items():
+            animations[view] = assemble_animation(paths, run_dir / f"{view}{suffix}", fps)
+    return RenderOutput(frames=writer.paths, animations=animations)

@@ -1,0 +1,629 @@
+"""Headless software renderer in Taichi: shaded spheres and force capsules to PNG.
+
+Needs no display, GPU or system package (reference notes, rerun_and_rendering.md
+section 2(ii)). One frame is three passes over Taichi ndarrays:
+
+1. spheres are splatted over their exact screen bounding boxes, each pixel
+   ray-traced against the sphere for the exact front-surface depth;
+2. segments (contact forces, ring and cap outlines) are splatted as
+   screen-space capsules whose pixel half-width is given per segment;
+3. a deferred pass shades each pixel's nearest primitive (Lambert + ambient +
+   Blinn-Phong specular) on a white background.
+
+Passes 1 and 2 share one packed int64 z-buffer, `(depth_q << 24) | primitive_id`,
+updated with `ti.atomic_min`, so occlusion between spheres and lines is exact and
+the result does not depend on thread order. Primitive ids 0..N-1 are spheres,
+N.. are segments. Geometry is moved into camera ("view") coordinates on the host
+(x right, y up, z forward into the scene), so the kernels only see view space.
+
+Kernels take every input as an ndarray argument and are compiled once for any
+particle or segment count; there are no module-level fields.
+"""
+
+# No `from __future__ import annotations`: Taichi reads kernel annotations as objects.
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import taichi as ti
+
+from tdem import runtime
+from tdem.viz.frame import Frame, cap_outlines, ring_outlines
+
+_ID_BITS = 24
+_ID_MASK = (1 << _ID_BITS) - 1
+_DEPTH_SCALE = float((1 << (63 - _ID_BITS)) - 1)  # depth_q uses the remaining 39 bits
+_CLEAR_KEY = (1 << 63) - 1  # "nothing here"; larger than any packed key
+_MAX_PRIMITIVES = 1 << _ID_BITS
+_NEAR_Z = 1e-9  # [m] segments with an end at or behind the eye plane are skipped (no clipping)
+
+_AMBIENT = 0.32
+_DIFFUSE = 0.72
+_SPECULAR = 0.28
+_SHININESS = 40.0
+# Light from the upper left, on the camera side (view space: x right, y up, z forward).
+_LIGHT = tuple(float(v) for v in np.array([-0.45, 0.6, -1.0]) / np.linalg.norm([-0.45, 0.6, -1.0]))
+_HALFWAY = tuple(float(v) for v in np.add(_LIGHT, (0.0, 0.0, -1.0)) / np.linalg.norm(np.add(_LIGHT, (0.0, 0.0, -1.0))))
+
+RING_COLOR = (150, 150, 150)
+CAP_COLOR = (70, 70, 70)
+BACKGROUND = (255, 255, 255)
+
+
+# ----------------------------------------------------------------------------- colour maps
+
+# Anchor colours (RGB in [0, 1]) interpolated linearly into 256-entry tables.
+_ANCHORS = {
+    # matplotlib's viridis sampled at 0, 1/8, ..., 7/8, 15/16, 1.
+    "viridis": ([0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 0.9375, 1.0],
+                [(0.267004, 0.004874, 0.329415), (0.282623, 0.140926, 0.457517),
+                 (0.253935, 0.265254, 0.529983), (0.206756, 0.371758, 0.553117),
+                 (0.163625, 0.471133, 0.558148), (0.127568, 0.566949, 0.550556),
+                 (0.134692, 0.658636, 0.517649), (0.266941, 0.748751, 0.440573),
+                 (0.626579, 0.854645, 0.223353), (0.993248, 0.906157, 0.143936)]),
+    # Pale grey to dark red: weak contacts fade into the white background and
+    # strong chains stand out (a yellow top, as in viridis, vanishes on white).
+    "force": ([0.0, 0.25, 0.5, 0.75, 1.0],
+              [(0.82, 0.84, 0.88), (0.99, 0.76, 0.38), (0.94, 0.42, 0.16),
+               (0.70, 0.07, 0.07), (0.30, 0.0, 0.02)]),
+}
+
+
+def _table(name: str) -> np.ndarray:
+    stops, colours = _ANCHORS[name]
+    x = np.linspace(0.0, 1.0, 256)
+    colours = np.asarray(colours)
+    return np.stack([np.interp(x, stops, colours[:, k]) for k in range(3)], axis=1)
+
+
+COLORMAPS: dict[str, np.ndarray] = {name: _table(name) for name in _ANCHORS}
+"""Colour tables by name: (256, 3) float64 RGB in [0, 1]."""
+
+
+def colormap(values: np.ndarray, vmin: float | None = None, vmax: float | None = None, *,
+             name: str = "viridis") -> np.ndarray:
+    """Map scalars to colours: (M,) values -> (M, 3) uint8 RGB.
+
+    `vmin`/`vmax` default to the data range; values outside are clamped, and a
+    degenerate range maps everything to the middle of the table.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    table = COLORMAPS[name]
+    if values.size == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    lo = float(np.min(values)) if vmin is None else float(vmin)
+    hi = float(np.max(values)) if vmax is None else float(vmax)
+    if hi > lo:
+        u = np.clip((values - lo) / (hi - lo), 0.0, 1.0)
+    else:
+        u = np.full(values.shape, 0.5)
+    return np.round(table[np.round(u * 255).astype(np.int64)] * 255.0).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- camera
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A pinhole (or orthographic) camera; z is up in the world.
+
+    Attributes:
+        eye: (3,) camera position [m].
+        look_at: (3,) point on the view axis [m].
+        up: (3,) world direction that appears upwards in the image.
+        fov_deg: vertical field of view [deg]; for an orthographic camera the
+            visible height is `2 * |look_at - eye| * tan(fov / 2)` [m].
+        orthographic: parallel projection instead of perspective.
+        width, height: image size [px].
+
+    Pixel (row i, column j) covers the image-plane square [j, j + 1) x [i, i + 1)
+    with row 0 at the top; `project` returns these continuous coordinates.
+    """
+
+    eye: tuple[float, float, float]
+    look_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov_deg: float = 30.0
+    orthographic: bool = False
+    width: int = 1280
+    height: int = 720
+
+    def basis(self) -> np.ndarray:
+        """(3, 3) float64 rows: right, up and forward unit vectors in world coordinates."""
+        forward = np.asarray(self.look_at, float) - np.asarray(self.eye, float)
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, np.asarray(self.up, float))
+        if np.linalg.norm(right) < 1e-12:
+            raise ValueError("Camera.up is parallel to the view direction")
+        right /= np.linalg.norm(right)
+        return np.stack([right, np.cross(right, forward), forward])
+
+    @property
+    def focal_px(self) -> float:
+        """Perspective: focal length [px]. Orthographic: image scale [px/m]."""
+        tan_half = math.tan(math.radians(self.fov_deg) / 2.0)
+        if self.orthographic:
+            distance = float(np.linalg.norm(np.subtract(self.look_at, self.eye)))
+            return 0.5 * self.height / (distance * tan_half)
+        return 0.5 * self.height / tan_half
+
+    def to_view(self, points: np.ndarray) -> np.ndarray:
+        """World points (..., 3) [m] -> view coordinates (..., 3) float64 (x right, y up, z forward) [m]."""
+        return (np.asarray(points, float) - np.asarray(self.eye, float)) @ self.basis().T
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points (..., 3) [m] -> continuous pixel coordinates (..., 2) float64 (column, row)."""
+        view = self.to_view(points)
+        scale = self.focal_px if self.orthographic else self.focal_px / view[..., 2]
+        return np.stack([0.5 * self.width + scale * view[..., 0],
+                         0.5 * self.height - scale * view[..., 1]], axis=-1)
+
+    def removed_quadrant(self) -> tuple[int, int]:
+        """Signs (sx, sy) of the x-y quadrant that faces the camera.
+
+        The quadrant is the one containing the horizontal direction from
+        `look_at` to `eye`; a zero component counts as positive.
+        """
+        dx, dy = np.subtract(self.eye, self.look_at)[:2]
+        return (1 if dx >= 0 else -1, 1 if dy >= 0 else -1)
+
+    @classmethod
+    def for_specimen(cls, radius: float, height: float, *, resolution: tuple[int, int] = (1280, 720),
+                     azimuth_deg: float = -45.0, elevation_deg: float = 25.0, fov_deg: float = 30.0,
+                     orthographic: bool = False, margin: float = 0.06) -> "Camera":
+        """Frame a cylinder of `radius` and `height` [m] standing on z = 0 on the z axis.
+
+        The eye looks at the cylinder's mid-height from `azimuth_deg` (from +x
+        towards +y; the default -45 puts it in the x > 0, y < 0 quadrant) and
+        `elevation_deg` above the horizontal, at the distance where the
+        cylinder's outline just fits with `margin` (fraction of each image
+        side) left free on the tightest side.
+        """
+        width, height_px = resolution
+        look_at = np.array([0.0, 0.0, 0.5 * height])
+        az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+        direction = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        angle = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
+        rim = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros_like(angle)], axis=1)
+        outline = np.concatenate([rim, rim + [0.0, 0.0, height]])
+
+        def camera_at(distance: float) -> Camera:
+            return cls(eye=tuple(float(v) for v in look_at + distance * direction),
+                       look_at=tuple(float(v) for v in look_at),
+                       fov_deg=fov_deg, orthographic=orthographic, width=width, height=height_px)
+
+        def fits(distance: float) -> bool:
+            cam = camera_at(distance)
+            if not orthographic and np.min(cam.to_view(outline)[:, 2]) <= 0.0:
+                return False
+            px = cam.project(outline)
+            return bool(np.all((px[:, 0] >= margin * width) & (px[:, 0] <= (1 - margin) * width)
+                               & (px[:, 1] >= margin * height_px) & (px[:, 1] <= (1 - margin) * height_px)))
+
+        # Bisection on the eye distance: the outline shrinks monotonically with distance.
+        near, far = 0.0, 4.0 * math.hypot(radius, height)
+        while not fits(far):
+            far *= 2.0
+        for _ in range(50):
+            mid = 0.5 * (near + far)
+            near, far = (near, mid) if fits(mid) else (mid, far)
+        return camera_at(far)
+
+
+def cutaway_mask(position: np.ndarray, camera: Camera, *, axis_xy: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Which points survive the cut-away: (N,) bool, False for the removed quadrant.
+
+    Rule: with (sx, sy) = `camera.removed_quadrant()`, a point at (x, y) is
+    removed when `sx * (x - axis_x) > 0` and `sy * (y - axis_y) > 0`, i.e. it
+    lies strictly inside the quarter of the specimen facing the camera. For the
+    default camera (x > 0, y < 0 quadrant) that is x > 0 and y < 0.
+    """
+    sx, sy = camera.removed_quadrant()
+    position = np.asarray(position, float).reshape(-1, 3)
+    removed = (sx * (position[:, 0] - axis_xy[0]) > 0.0) & (sy * (position[:, 1] - axis_xy[1]) > 0.0)
+    return ~removed
+
+
+# ----------------------------------------------------------------------------- kernels
+
+_f64_1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+_f64_2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
+_f64_3 = ti.types.ndarray(dtype=ti.f64, ndim=3)
+_u8_2 = ti.types.ndarray(dtype=ti.u8, ndim=2)
+_u8_3 = ti.types.ndarray(dtype=ti.u8, ndim=3)
+_i64_2 = ti.types.ndarray(dtype=ti.i64, ndim=2)
+
+
+@ti.func
+def _pixel_to_plane(px, py, focal, cx, cy):
+    """Pixel centre -> image-plane coordinates: tangents (perspective) or metres (orthographic)."""
+    return ti.Vector([(px + 0.5 - cx) / focal, (cy - py - 0.5) / focal])
+
+
+@ti.func
+def _sphere_hit(plane, ortho, c, r):
+    """Front intersection of a pixel ray with a sphere, in view space.
+
+    Returns (x, y, z, ok): the hit point [m] and ok = 1.0 on a hit, 0.0 on a miss.
+    """
+    out = ti.Vector([0.0, 0.0, 0.0, 0.0])
+    if ortho:
+        dx = c[0] - plane[0]
+        dy = c[1] - plane[1]
+        disc = r * r - dx * dx - dy * dy
+        if disc >= 0.0:
+            out = ti.Vector([plane[0], plane[1], c[2] - ti.sqrt(disc), 1.0])
+    else:
+        d = ti.Vector([plane[0], plane[1], 1.0]).normalized()
+        b = c.dot(d)
+        # f64 keeps |c|^2 - b^2 accurate to ~1e-17 m^2, far below r^2 ~ 1e-6 m^2.
+        disc = r * r - (c.dot(c) - b * b)
+        if disc >= 0.0:
+            t = b - ti.sqrt(disc)
+            if t > 0.0:
+                hit = t * d
+                out = ti.Vector([hit[0], hit[1], hit[2], 1.0])
+    return out
+
+
+@ti.func
+def _to_screen(p, ortho, focal, cx, cy):
+    """View-space point -> continuous pixel coordinates (column, row)."""
+    scale = focal
+    if not ortho:
+        scale = focal / p[2]
+    return ti.Vector([cx + scale * p[0], cy - scale * p[1]])
+
+
+@ti.func
+def _closest_on_segment(p, a, b):
+    """(t, distance) of the point of screen segment a-b closest to p, t in [0, 1]."""
+    ab = b - a
+    length2 = ab.dot(ab)
+    t = 0.0
+    if length2 > 0.0:
+        t = ti.math.clamp((p - a).dot(ab) / length2, 0.0, 1.0)
+    return ti.Vector([t, (p - (a + t * ab)).norm()])
+
+
+@ti.func
+def _pack(z, z_near, z_span, primitive):
+    q = ti.cast(ti.math.clamp((z - z_near) / z_span, 0.0, 1.0) * _DEPTH_SCALE, ti.i64)
+    return (q << _ID_BITS) | ti.cast(primitive, ti.i64)
+
+
+@ti.func
+def _pixel_box(lo_x, hi_x, lo_y, hi_y, width, height):
+    """Inclusive pixel index box [x0, x1] x [y0, y1] covering a continuous screen box, clamped to the image."""
+    big = 1.0e7  # keeps the float -> int casts in range for primitives far off screen
+    x0 = ti.max(0, ti.cast(ti.floor(ti.math.clamp(lo_x, -big, big)), ti.i32))
+    x1 = ti.min(width - 1, ti.cast(ti.floor(ti.math.clamp(hi_x, -big, big)), ti.i32))
+    y0 = ti.max(0, ti.cast(ti.floor(ti.math.clamp(lo_y, -big, big)), ti.i32))
+    y1 = ti.min(height - 1, ti.cast(ti.floor(ti.math.clamp(hi_y, -big, big)), ti.i32))
+    return ti.Vector([x0, x1, y0, y1])
+
+
+@ti.kernel
+def _clear_kernel(zbuf: _i64_2):
+    for i, j in ti.ndrange(zbuf.shape[0], zbuf.shape[1]):
+        zbuf[i, j] = ti.i64(_CLEAR_KEY)
+
+
+@ti.kernel
+def _splat_spheres_kernel(center: _f64_2, radius: _f64_1, focal: ti.f64, cx: ti.f64, cy: ti.f64,
+                          ortho: ti.i32, z_near: ti.f64, z_span: ti.f64, zbuf: _i64_2):
+    height, width = zbuf.shape[0], zbuf.shape[1]
+    for s in range(center.shape[0]):  # outermost loop: the one Taichi parallelises
+        c = ti.Vector([center[s, 0], center[s, 1], center[s, 2]])
+        r = radius[s]
+        visible = 0
+        ext = ti.Vector([0.0, 0.0, 0.0, 0.0])  # image-plane extent: x_lo, x_hi, y_lo, y_hi
+        if ortho:
+            ext = ti.Vector([c[0] - r, c[0] + r, c[1] - r, c[1] + r])
+            visible = 1
+        elif c[2] > r:
+            # Exact silhouette bounds: the planes through the eye tangent to the sphere,
+            # slopes (x z +- r sqrt(x^2 + z^2 - r^2)) / (z^2 - r^2), and likewise for y.
+            den = c[2] * c[2] - r * r
+            qx = r * ti.sqrt(c[0] * c[0] + den)
+            qy = r * ti.sqrt(c[1] * c[1] + den)
+            ext = ti.Vector([(c[0] * c[2] - qx) / den, (c[0] * c[2] + qx) / den,
+                             (c[1] * c[2] - qy) / den, (c[1] * c[2] + qy) / den])
+            visible = 1
+        if visible:
+            box = _pixel_box(cx + focal * ext[0], cx + focal * ext[1],
+                             cy - focal * ext[3], cy - focal * ext[2], width, height)
+            for py in range(box[2], box[3] + 1):
+                for px in range(box[0], box[1] + 1):
+                    hit = _sphere_hit(_pixel_to_plane(px, py, focal, cx, cy), ortho, c, r)
+                    if hit[3] > 0.0:
+                        ti.atomic_min(zbuf[py, px], _pack(hit[2], z_near, z_span, s))
+
+
+@ti.kernel
+def _splat_segments_kernel(segment: _f64_3, half_width: _f64_1, id_offset: ti.i32, focal: ti.f64,
+                           cx: ti.f64, cy: ti.f64, ortho: ti.i32, z_near: ti.f64, z_span: ti.f64,
+                           zbuf: _i64_2):
+    height, width = zbuf.shape[0], zbuf.shape[1]
+    for s in range(segment.shape[0]):
+        a = ti.Vector([segment[s, 0, 0], segment[s, 0, 1], segment[s, 0, 2]])
+        b = ti.Vector([segment[s, 1, 0], segment[s, 1, 1], segment[s, 1, 2]])
+        if ortho or (a[2] > _NEAR_Z and b[2] > _NEAR_Z):
+            sa = _to_screen(a, ortho, focal, cx, cy)
+            sb = _to_screen(b, ortho, focal, cx, cy)
+            w = half_width[s]
+            box = _pixel_box(ti.min(sa[0], sb[0]) - w, ti.max(sa[0], sb[0]) + w,
+                             ti.min(sa[1], sb[1]) - w, ti.max(sa[1], sb[1]) + w, width, height)
+            for py in range(box[2], box[3] + 1):
+                for px in range(box[0], box[1] + 1):
+                    td = _closest_on_segment(ti.Vector([px + 0.5, py + 0.5]), sa, sb)
+                    if td[1] <= w:
+                        t = td[0]
+                        z = 0.0
+                        world_half_width = 0.0  # tube radius at this depth [m]
+                        if ortho:
+                            z = (1.0 - t) * a[2] + t * b[2]
+                            world_half_width = w / focal
+                        else:
+                            z = 1.0 / ((1.0 - t) / a[2] + t / b[2])  # 1/z is linear in screen space
+                            world_half_width = w * z / focal
+                        # Depth of the tube's front surface, so lines sort correctly against spheres.
+                        u = td[1] / w
+                        z -= world_half_width * ti.sqrt(ti.max(0.0, 1.0 - u * u))
+                        ti.atomic_min(zbuf[py, px], _pack(z, z_near, z_span, id_offset + s))
+
+
+@ti.func
+def _lit(normal, base):
+    """Lambert + ambient + Blinn-Phong specular for a view-space normal and RGB base in [0, 1]."""
+    light = ti.Vector([_LIGHT[0], _LIGHT[1], _LIGHT[2]])
+    halfway = ti.Vector([_HALFWAY[0], _HALFWAY[1], _HALFWAY[2]])
+    diffuse = ti.max(0.0, normal.dot(light))
+    specular = ti.pow(ti.max(0.0, normal.dot(halfway)), _SHININESS)
+    return ti.math.clamp(base * (_AMBIENT + _DIFFUSE * diffuse) + _SPECULAR * specular, 0.0, 1.0)
+
+
+@ti.kernel
+def _shade_kernel(zbuf: _i64_2, sphere_center: _f64_2, sphere_radius: _f64_1, sphere_color: _u8_2,
+                  segment: _f64_3, segment_half_width: _f64_1, segment_color: _u8_2,
+                  focal: ti.f64, cx: ti.f64, cy: ti.f64, ortho: ti.i32, image: _u8_3):
+    n_sphere = sphere_center.shape[0]
+    for py, px in ti.ndrange(zbuf.shape[0], zbuf.shape[1]):
+        key = zbuf[py, px]
+        rgb = ti.Vector([BACKGROUND[0], BACKGROUND[1], BACKGROUND[2]]) / 255.0
+        if key != ti.i64(_CLEAR_KEY):
+            primitive = ti.cast(key & _ID_MASK, ti.i32)
+            normal = ti.Vector([0.0, 0.0, -1.0])
+            base = ti.Vector([0.0, 0.0, 0.0])
+            if primitive < n_sphere:
+                c = ti.Vector([sphere_center[primitive, 0], sphere_center[primitive, 1],
+                               sphere_center[primitive, 2]])
+                hit = _sphere_hit(_pixel_to_plane(px, py, focal, cx, cy), ortho, c, sphere_radius[primitive])
+                if hit[3] > 0.0:
+                    normal = (ti.Vector([hit[0], hit[1], hit[2]]) - c).normalized()
+                for k in ti.static(range(3)):
+                    base[k] = ti.cast(sphere_color[primitive, k], ti.f64) / 255.0
+            else:
+                s = primitive - n_sphere
+                a = ti.Vector([segment[s, 0, 0], segment[s, 0, 1], segment[s, 0, 2]])
+                b = ti.Vector([segment[s, 1, 0], segment[s, 1, 1], segment[s, 1, 2]])
+                sa = _to_screen(a, ortho, focal, cx, cy)
+                sb = _to_screen(b, ortho, focal, cx, cy)
+                p = ti.Vector([px + 0.5, py + 0.5])
+                td = _closest_on_segment(p, sa, sb)
+                if td[1] > 0.0:
+                    # Tube normal: across the line in the image plane, bulging towards the eye.
+                    u = ti.min(1.0, td[1] / segment_half_width[s])
+                    across = (p - (sa + td[0] * (sb - sa))) / td[1]
+                    normal = ti.Vector([u * across[0], -u * across[1], -ti.sqrt(1.0 - u * u)])
+                for k in ti.static(range(3)):
+                    base[k] = ti.cast(segment_color[s, k], ti.f64) / 255.0
+            rgb = _lit(normal, base)
+        for k in ti.static(range(3)):
+            image[py, px, k] = ti.cast(rgb[k] * 255.0 + 0.5, ti.u8)
+
+
+# ----------------------------------------------------------------------------- renderer
+
+_COLOR_BY = {
+    # name: (value per particle, legend label)
+    "displacement": (lambda f: np.linalg.norm(f.displacement, axis=1), "|displacement| [m]"),
+    "velocity": (lambda f: np.linalg.norm(f.velocity, axis=1), "|velocity| [m/s]"),
+    "radius": (lambda f: f.radius, "radius [m]"),
+}
+
+
+def _polyline_segments(polylines: np.ndarray) -> np.ndarray:
+    """(K, P, 3) polylines -> (K * (P - 1), 2, 3) float64 segments."""
+    return np.stack([polylines[:, :-1], polylines[:, 1:]], axis=2).reshape(-1, 2, 3)
+
+
+class Renderer:
+    """Renders `Frame`s to (height, width, 3) uint8 RGB images at one resolution.
+
+    Holds the z-buffer (height, width) int64 and image (height, width, 3) uint8
+    ndarrays, so repeated frames allocate nothing on the device. Initialises
+    Taichi on the CPU through `tdem.runtime.init` if nothing else has yet (the
+    offline `tdem render` path); otherwise it uses the arch already chosen.
+    """
+
+    def __init__(self, width: int = 1280, height: int = 720):
+        if runtime.active_arch() is None:
+            runtime.init("cpu")
+        self.width = int(width)
+        self.height = int(height)
+        self._zbuf = ti.ndarray(dtype=ti.i64, shape=(self.height, self.width))
+        self._image = ti.ndarray(dtype=ti.u8, shape=(self.height, self.width, 3))
+
+    @property
+    def line_scale(self) -> float:
+        """Pixel widths are given for a 720-row image and scaled by this factor."""
+        return self.height / 720.0
+
+    def render(self, camera: Camera, *, sphere_center: np.ndarray | None = None,
+               sphere_radius: np.ndarray | None = None, sphere_color: np.ndarray | None = None,
+               segments: np.ndarray | None = None, segment_half_width_px: np.ndarray | None = None,
+               segment_color: np.ndarray | None = None) -> np.ndarray:
+        """Draw spheres and capsules (world coordinates) and return the shaded image.
+
+        Args:
+            camera: must have this renderer's width and height.
+            sphere_center: (N, 3) float64 [m]; sphere_radius: (N,) float64 [m];
+                sphere_color: (N, 3) uint8 RGB.
+            segments: (S, 2, 3) float64 end points [m]; segment_half_width_px:
+                (S,) float64 half-width [px]; segment_color: (S, 3) uint8 RGB.
+
+        Returns:
+            (height, width, 3) uint8 RGB, no legend.
+        """
+        if (camera.width, camera.height) != (self.width, self.height):
+            raise ValueError(f"camera is {camera.width}x{camera.height}, renderer is {self.width}x{self.height}")
+        centre = camera.to_view(np.zeros((0, 3)) if sphere_center is None else sphere_center).reshape(-1, 3)
+        n = centre.shape[0]
+        radius = np.ascontiguousarray(np.zeros(0) if sphere_radius is None else sphere_radius, dtype=np.float64)
+        colour = np.ascontiguousarray(np.zeros((n, 3)) if sphere_color is None else sphere_color, dtype=np.uint8)
+        seg = camera.to_view(np.zeros((0, 2, 3)) if segments is None else segments).reshape(-1, 2, 3)
+        half_width = np.ascontiguousarray(np.zeros(0) if segment_half_width_px is None else segment_half_width_px,
+                                          dtype=np.float64)
+        seg_colour = np.ascontiguousarray(np.zeros((seg.shape[0], 3)) if segment_color is None else segment_color,
+                                          dtype=np.uint8)
+        if radius.shape != (n,) or colour.shape != (n, 3):
+            raise ValueError("sphere_radius must be (N,) and sphere_color (N, 3) for (N, 3) sphere_center")
+        if half_width.shape != (seg.shape[0],) or seg_colour.shape != (seg.shape[0], 3):
+            raise ValueError("segment_half_width_px must be (S,) and segment_color (S, 3) for (S, 2, 3) segments")
+        if n + seg.shape[0] >= _MAX_PRIMITIVES:
+            raise ValueError(f"at most {_MAX_PRIMITIVES - 1} primitives per image, got {n + seg.shape[0]}")
+
+        # Depth range of everything drawn, so the 39 depth bits span only the scene.
+        z_lo = [np.min(centre[:, 2] - radius)] if n else []
+        z_hi = [np.max(centre[:, 2] + radius)] if n else []
+        if seg.shape[0]:
+            z_lo.append(np.min(seg[..., 2]))
+            z_hi.append(np.max(seg[..., 2]))
+        z_near = float(min(z_lo, default=0.0))
+        z_span = max(float(max(z_hi, default=1.0)) - z_near, 1e-12)
+
+        focal, cx, cy, ortho = camera.focal_px, 0.5 * self.width, 0.5 * self.height, int(camera.orthographic)
+        centre = np.ascontiguousarray(centre)
+        seg = np.ascontiguousarray(seg)
+        _clear_kernel(self._zbuf)
+        _splat_spheres_kernel(centre, radius, focal, cx, cy, ortho, z_near, z_span, self._zbuf)
+        _splat_segments_kernel(seg, half_width, n, focal, cx, cy, ortho, z_near, z_span, self._zbuf)
+        _shade_kernel(self._zbuf, centre, radius, colour, seg, half_width, seg_colour,
+                      focal, cx, cy, ortho, self._image)
+        return self._image.to_numpy()
+
+    def _outline_segments(self, frame: Frame, keep: callable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ring and cap outlines as segments, half-widths [px] and colours, filtered by `keep(midpoints)`."""
+        rings = _polyline_segments(ring_outlines(frame))
+        caps = _polyline_segments(cap_outlines(frame))
+        seg = np.concatenate([rings, caps])
+        half_width = np.maximum(np.concatenate([np.full(len(rings), 0.9), np.full(len(caps), 1.3)])
+                                * self.line_scale, 0.5)
+        colour = np.concatenate([np.tile(RING_COLOR, (len(rings), 1)), np.tile(CAP_COLOR, (len(caps), 1))])
+        mask = keep(seg.mean(axis=1))
+        return seg[mask], half_width[mask], colour[mask].astype(np.uint8)
+
+    def render_cutaway(self, frame: Frame, camera: Camera, *, color_by: str = "displacement",
+                       value_range: tuple[float, float] | None = None,
+                       axis_xy: tuple[float, float] = (0.0, 0.0), legend: bool = True) -> np.ndarray:
+        """Shaded particles with the quadrant facing the camera removed (see `cutaway_mask`).
+
+        Particles are coloured by `color_by` ("displacement" or "velocity"
+        magnitude, or "radius") with the viridis map over `value_range`
+        (default: the range over all particles, so the scale does not depend
+        on the cut). Ring and cap outlines outside the removed quadrant are
+        drawn too. Returns (height, width, 3) uint8.
+        """
+        if color_by not in _COLOR_BY:
+            raise ValueError(f"color_by must be one of {tuple(_COLOR_BY)}, got {color_by!r}")
+        value_of, label = _COLOR_BY[color_by]
+        values = value_of(frame)
+        lo, hi = value_range if value_range is not None else _data_range(values)
+        keep = cutaway_mask(frame.position, camera, axis_xy=axis_xy)
+        seg, half_width, seg_colour = self._outline_segments(
+            frame, lambda p: cutaway_mask(p, camera, axis_xy=axis_xy))
+        image = self.render(camera, sphere_center=frame.position[keep], sphere_radius=frame.radius[keep],
+                            sphere_color=colormap(values[keep], lo, hi), segments=seg,
+                            segment_half_width_px=half_width, segment_color=seg_colour)
+        if legend:
+            image = annotate(image, title=_title(frame), bar=(lo, hi, label, "viridis"))
+        return image
+
+    def render_forces(self, frame: Frame, camera: Camera, *, force_range: tuple[float, float] | None = None,
+                      legend: bool = True) -> np.ndarray:
+        """The contact force network; particles are not drawn.
+
+        Each ball-ball contact is a capsule between the two centres whose pixel
+        half-width is 1.2 px x force / mean force (at 720 rows, clipped to
+        [0.6, 7] px, and never below 0.5 px) and whose colour follows the "force" map over
+        `force_range` [N] (default 0 to the largest force). Rings and caps are
+        drawn as thin grey outlines. Returns (height, width, 3) uint8.
+        """
+        force = frame.contact_force
+        lo, hi = force_range if force_range is not None else (0.0, float(np.max(force, initial=0.0)))
+        mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
+        # Never below half a pixel, so that weak contacts stay visible in small images.
+        half_width = np.maximum(np.clip(1.2 * force / mean, 0.6, 7.0) * self.line_scale, 0.5)
+        outline, outline_width, outline_colour = self._outline_segments(frame, lambda p: np.ones(len(p), bool))
+        image = self.render(camera, segments=np.concatenate([frame.contact_segments, outline]),
+                            segment_half_width_px=np.concatenate([half_width, outline_width]),
+                            segment_color=np.concatenate([colormap(force, lo, hi, name="force"), outline_colour]))
+        if legend:
+            image = annotate(image, title=_title(frame), bar=(lo, hi, "normal force [N]", "force"))
+        return image
+
+
+def _data_range(values: np.ndarray) -> tuple[float, float]:
+    if values.size == 0:
+        return 0.0, 1.0
+    return float(np.min(values)), float(np.max(values))
+
+
+def _title(frame: Frame) -> str:
+    return f"{frame.stage}   step {frame.step}   t = {frame.time:.4g} s"
+
+
+# ----------------------------------------------------------------------------- legend, PNG
+
+def annotate(image: np.ndarray, *, title: str | None = None,
+             bar: tuple[float, float, str, str] | None = None) -> np.ndarray:
+    """Draw a title (top left) and a vertical colour bar (right) on a copy of `image`.
+
+    `bar` is (vmin, vmax, label, colormap name); the bar is labelled with its
+    min at the bottom, max at the top and `label` above. Returns (H, W, 3) uint8.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    height, width = image.shape[:2]
+    font_px = max(9, round(height / 48))
+    font = ImageFont.load_default(size=font_px)
+    canvas = Image.fromarray(np.ascontiguousarray(image))
+    draw = ImageDraw.Draw(canvas)
+    ink = (30, 30, 30)
+    if title:
+        draw.text((round(0.015 * width), round(0.015 * height)), title, fill=ink, font=font)
+    if bar is not None:
+        vmin, vmax, label, name = bar
+        bar_w = max(6, round(width / 80))
+        bar_h = round(0.45 * height)
+        x0 = width - bar_w - round(0.08 * width)
+        y0 = (height - bar_h) // 2
+        ramp = (COLORMAPS[name][np.linspace(255, 0, bar_h).round().astype(int)] * 255).round().astype(np.uint8)
+        canvas.paste(Image.fromarray(np.repeat(ramp[:, None, :], bar_w, axis=1)), (x0, y0))
+        draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline=ink)
+        text_x = x0 + bar_w + max(3, font_px // 3)
+        draw.text((text_x, y0), f"{vmax:.3g}", fill=ink, font=font, anchor="lm")
+        draw.text((text_x, y0 + bar_h), f"{vmin:.3g}", fill=ink, font=font, anchor="lm")
+        draw.text((x0 + bar_w // 2, y0 - font_px), label, fill=ink, font=font, anchor="ms")
+    return np.asarray(canvas)
+
+
+def save_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write a (H, W, 3) uint8 image as PNG; zlib level 1 is ~2-3x faster than Pillow's default."""
+    import imageio.v3 as iio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, np.ascontiguousarray(image, dtype=np.uint8), extension=".png", compress_level=1)
+    return path

@@ -1,0 +1,252 @@
+"""`RerunLogger`: a sink that logs `Frame`s to a Rerun recording (rerun-sdk 0.41).
+
+Follows the measured recipe in reference/rerun_and_rendering.md section 1:
+
+- "save": write `run_dir/tdem.rrd` only (headless runs).
+- "serve": host a gRPC server in this process (`GrpcServerSink`) that a viewer
+  can attach to at any time, and also write the file; never blocks.
+- "connect": stream to an already running viewer at `url` and also write the
+  file. The port is probed first because `connect_grpc` with nothing
+  listening eventually blocks the logging thread (pitfall P1); if nothing
+  answers, the logger warns and only writes the file.
+
+Each logger owns its own `rr.RecordingStream`, so several can coexist (tests)
+and the global Rerun state is left alone. `rerun` is imported only when a
+logger is created, so `import tdem` does not pay for it.
+"""
+
+from __future__ import annotations
+
+import socket
+import urllib.parse
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from tdem.viz.frame import Frame, cap_outlines, ring_outlines
+
+MODES = ("save", "serve", "connect")
+COLOR_BY = ("displacement", "velocity", "stage")
+FORCES = ("all", "above_mean", "none")
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+_STAGE_PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40),
+                  (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)]
+_RING_COLOR = (150, 150, 150)
+_CAP_COLOR = (70, 70, 70)
+
+
+def _port_open(host: str, port: int, timeout_s: float) -> str | None:
+    """None if a TCP connect to host:port succeeds within `timeout_s` [s], else the error text."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return None
+    except OSError as error:
+        return str(error) or type(error).__name__
+
+
+def _polar_curve(bin_deg: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """Closed polar curve (2B + 1, 2) float32 of a [0, 180) rose mirrored to 360 deg, radius value / max.
+
+    Spatial2DView's y axis points down (pitfall P3), so y = -r sin(theta) keeps
+    90 deg (vertical contact normals) at the top.
+    """
+    peak = float(np.max(value)) if value.size and np.max(value) > 0 else 1.0
+    theta = np.radians(np.concatenate([bin_deg, bin_deg + 180.0, bin_deg[:1]]))
+    r = np.concatenate([value, value, value[:1]]) / peak
+    return np.stack([r * np.cos(theta), -r * np.sin(theta)], axis=1).astype(np.float32)
+
+
+class RerunLogger:
+    """Log `Frame`s to Rerun on the timelines "step" (sequence) and "sim_time" (duration [s]).
+
+    Entities: `/world/particles` (Points3D), `/world/rings` and `/world/caps`
+    (closed LineStrips3D outlines), `/world/forces` (LineStrips3D, one strip per
+    contact, radius proportional to force / mean force), `/rose/force/bar` and
+    `/rose/density/bar` (BarChart over bin centres [deg]), `/rose/polar/force`
+    (LineStrips2D) and `/plots/<name>` (Scalars) for each `Frame.scalars` entry.
+
+    Args:
+        run_dir: the recording is written to `run_dir/tdem.rrd` in every mode.
+        mode: "save", "serve" or "connect" (see the module docstring).
+        url: viewer URL for "connect" (default `DEFAULT_URL`).
+        port: gRPC port for "serve".
+        color_by: particle colours from "displacement" or "velocity" magnitude
+            (viridis, per-frame range) or one colour per "stage".
+        forces: "all" contacts, only those "above_mean" force, or "none".
+        specimen_radius, specimen_height: [m] frame the default 3D view; when
+            omitted, the first logged frame supplies them.
+        connect_timeout_s: TCP probe timeout for "connect" [s].
+        recording_id: Rerun recording id (default: a random one).
+
+    Attributes:
+        path: the .rrd file written.
+        url: the URL a viewer connects to ("serve"), the viewer streamed to
+            ("connect" with a viewer found), else None.
+        mode: the mode in effect ("save" after a failed "connect").
+    """
+
+    def __init__(self, run_dir: str | Path, *, mode: str = "save", url: str | None = None, port: int = 9876,
+                 color_by: str = "displacement", forces: str = "all", specimen_radius: float | None = None,
+                 specimen_height: float | None = None, connect_timeout_s: float = 1.0,
+                 recording_id: str | None = None, application_id: str = "tdem"):
+        import rerun as rr
+
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if color_by not in COLOR_BY:
+            raise ValueError(f"color_by must be one of {COLOR_BY}, got {color_by!r}")
+        if forces not in FORCES:
+            raise ValueError(f"forces must be one of {FORCES}, got {forces!r}")
+        self._rr = rr
+        self.color_by = color_by
+        self.forces = forces
+        self.path = Path(run_dir) / "tdem.rrd"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.url: str | None = None
+        self.mode = mode
+        self._has_eye = specimen_radius is not None and specimen_height is not None
+        self._radii_count: int | None = None
+        self._series_logged: set[str] = set()
+        self._stage_colors: dict[str, tuple[int, int, int]] = {}
+        self._static_logged = False
+
+        self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
+        blueprint = self._blueprint(specimen_radius, specimen_height)
+        file_sink = rr.FileSink(self.path)
+        if mode == "serve":
+            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port, server_memory_limit="1GiB")
+            self._rec.set_sinks(server, file_sink, default_blueprint=blueprint)
+            self.url = server.uri
+            print(f"rerun: serving the live recording at {self.url} (open it with `rerun {self.url}`)", flush=True)
+        elif mode == "connect":
+            target = url or DEFAULT_URL
+            parts = urllib.parse.urlsplit(target)
+            host, target_port = parts.hostname or "127.0.0.1", parts.port or 9876
+            error = _port_open(host, target_port, connect_timeout_s)
+            if error is None:
+                self._rec.set_sinks(rr.GrpcSink(target), file_sink, default_blueprint=blueprint)
+                self.url = target
+            else:
+                warnings.warn(f"no Rerun viewer answers at {target} ({error}); logging to {self.path} only",
+                              RuntimeWarning, stacklevel=2)
+                self._rec.set_sinks(file_sink, default_blueprint=blueprint)
+                self.mode = "save"
+        else:
+            self._rec.set_sinks(file_sink, default_blueprint=blueprint)
+
+    def _blueprint(self, specimen_radius: float | None, specimen_height: float | None):
+        """3D view (white, eye above-front), full-history time series, bar-chart and polar roses."""
+        import rerun.blueprint as rrb
+
+        eye = None
+        if specimen_radius is not None and specimen_height is not None:
+            from tdem.viz.render import Camera
+
+            # The same viewpoint as the PNG frames, so the two agree.
+            camera = Camera.for_specimen(specimen_radius, specimen_height)
+            eye = rrb.EyeControls3D(position=camera.eye, look_target=camera.look_at, eye_up=(0.0, 0.0, 1.0))
+        # Without an explicit view range the time series shows only the latest ~1000 steps (pitfall P2).
+        full_history = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                                                             end=rrb.TimeRangeBoundary.cursor_relative()))
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(origin="/world", name="specimen", background=[255, 255, 255], eye_controls=eye),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin="/plots", name="measurements", axis_x=full_history),
+                    rrb.Horizontal(
+                        rrb.BarChartView(origin="/rose/force/bar", name="mean normal force per bin [N]"),
+                        rrb.BarChartView(origin="/rose/density/bar", name="contact fraction per bin"),
+                        rrb.Spatial2DView(origin="/rose/polar", name="force rose, x-z plane"),
+                    ),
+                    row_shares=[3, 2],
+                ),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        )
+
+    def _particle_colors(self, frame: Frame) -> np.ndarray:
+        """(N, 3) uint8 colours by the configured quantity."""
+        from tdem.viz.render import colormap
+
+        if self.color_by == "stage":
+            colour = self._stage_colors.setdefault(
+                frame.stage, _STAGE_PALETTE[len(self._stage_colors) % len(_STAGE_PALETTE)])
+            return np.tile(np.asarray(colour, dtype=np.uint8), (frame.particle_count, 1))
+        vector = frame.displacement if self.color_by == "displacement" else frame.velocity
+        return colormap(np.linalg.norm(vector, axis=1))
+
+    def log(self, frame: Frame) -> None:
+        """Log one frame at its step and simulated time."""
+        from tdem.viz.render import colormap
+
+        rr, rec = self._rr, self._rec
+        if not self._has_eye:
+            rec.send_blueprint(self._blueprint(frame.specimen_radius, max(frame.specimen_height, 1e-9)))
+            self._has_eye = True
+        if not self._static_logged:
+            ring = np.linspace(0.0, 2.0 * np.pi, 65)
+            rec.log("/rose/polar/reference", rr.LineStrips2D(
+                [np.stack([np.cos(ring), -np.sin(ring)], axis=1), [[-1.0, 0.0], [1.0, 0.0]], [[0.0, -1.0], [0.0, 1.0]]],
+                radii=0.004, colors=[200, 200, 200]), static=True)
+            self._static_logged = True
+        # Radii are static (logged once) and combine with the positions logged each frame;
+        # they are re-logged only if the particle count changes.
+        if self._radii_count != frame.particle_count:
+            rec.log("/world/particles", rr.Points3D.from_fields(radii=frame.radius.astype(np.float32)), static=True)
+            self._radii_count = frame.particle_count
+
+        rec.set_time("step", sequence=frame.step)
+        rec.set_time("sim_time", duration=frame.time)
+        rec.log("/world/particles", rr.Points3D(frame.position.astype(np.float32),
+                                                colors=self._particle_colors(frame)))
+        line_radius = 0.004 * frame.specimen_radius
+        if frame.ring_position.shape[0]:
+            rec.log("/world/rings", rr.LineStrips3D(ring_outlines(frame).astype(np.float32),
+                                                    radii=line_radius, colors=_RING_COLOR))
+        rec.log("/world/caps", rr.LineStrips3D(cap_outlines(frame).astype(np.float32),
+                                               radii=1.5 * line_radius, colors=_CAP_COLOR))
+        self._log_forces(frame, colormap)
+        if frame.rose_bin_deg.shape[0]:
+            rec.log("/rose/force/bar", rr.BarChart(frame.rose_mean_force, abscissa=frame.rose_bin_deg,
+                                                   color=[200, 90, 30]))
+            rec.log("/rose/density/bar", rr.BarChart(frame.rose_density, abscissa=frame.rose_bin_deg,
+                                                     color=[60, 110, 190]))
+            rec.log("/rose/polar/force", rr.LineStrips2D(
+                [_polar_curve(frame.rose_bin_deg, frame.rose_mean_force)], radii=0.01, colors=[200, 90, 30]))
+        for name, value in frame.scalars.items():
+            entity = f"/plots/{name}"
+            if name not in self._series_logged:
+                rec.log(entity, rr.SeriesLines(names=name, widths=2,
+                                               colors=_STAGE_PALETTE[len(self._series_logged) % len(_STAGE_PALETTE)]),
+                        static=True)
+                self._series_logged.add(name)
+            rec.log(entity, rr.Scalars(value))
+
+    def _log_forces(self, frame: Frame, colormap) -> None:
+        """Contact segments with radius 0.2 x median particle radius x force / mean force [m]."""
+        rr = self._rr
+        force = frame.contact_force
+        if self.forces == "none":
+            return
+        mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
+        keep = force > mean if self.forces == "above_mean" else np.ones(force.shape, dtype=bool)
+        base = 0.2 * float(np.median(frame.radius)) if frame.particle_count else 1e-4
+        self._rec.log("/world/forces", rr.LineStrips3D(
+            frame.contact_segments[keep].astype(np.float32),
+            radii=(base * force[keep] / mean).astype(np.float32),
+            colors=colormap(force[keep], 0.0, float(np.max(force, initial=0.0)), name="force")))
+
+    def close(self) -> None:
+        """Flush everything to the file (and viewer) and end the recording; stops a "serve" server."""
+        # A finite timeout: a viewer that vanished must not hang the end of a run (pitfall P1).
+        self._rec.flush(timeout_sec=30.0)
+        self._rec.disconnect()
+
+    def __enter__(self) -> RerunLogger:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,143 @@
+"""Benchmark the full DEM step on a dense packing (issue: core engine, item 8).
+
+Builds N balls (radii uniform in [0.9, 1.6] mm, Table 1 ball-ball parameters,
+local damping 0.7, gravity, dt = 1e-6 s) in a box of six facets by radius
+expansion to porosity ~0.40, settles it under gravity, then times a fixed
+number of full steps (neighbours, contacts with history and rolling
+resistance, facets, integration). Prints where the time goes; the last line is
+``particle-steps/s: <number> ...``.
+
+    python tools/bench.py [--n 14000] [--steps 2000] [--arch cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import time
+
+import numpy as np
+
+
+def build_config_text(box: float, height: float) -> str:
+    facets = []
+    for name, point, normal in (("x_low", (-box / 2, 0, 0), (1, 0, 0)), ("x_high", (box / 2, 0, 0), (-1, 0, 0)),
+                                ("y_low", (0, -box / 2, 0), (0, 1, 0)), ("y_high", (0, box / 2, 0), (0, -1, 0)),
+                                ("floor", (0, 0, 0), (0, 0, 1)), ("lid", (0, 0, height), (0, 0, -1))):
+        facets.append(f'[[facets]]\nname = "{name}"\npoint = {list(map(float, point))}\n'
+                      f'normal = {list(map(float, normal))}\n')
+    return f"""
+[simulation]
+dt = 1.0e-6
+gravity = [0.0, 0.0, -9.81]
+[damping]
+local = 0.7
+[contact.ball_ball]
+emod = 1.5e7
+fric = 0.6
+rr_fric = 0.2
+[contact.ball_facet]
+emod = 4.0e7
+fric = 0.9
+rr_fric = 0.2
+[neighbors]
+skin = 2.0e-4
+[[stages]]
+kind = "cycle"
+steps = 1
+""" + "\n".join(facets)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=14000, help="number of balls")
+    parser.add_argument("--steps", type=int, default=2000, help="timed steps")
+    parser.add_argument("--settle", type=int, default=3000, help="settling steps before timing")
+    parser.add_argument("--arch", default="cpu")
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args()
+
+    from tdem import config, generate, runtime
+    from tdem.model import build_model
+    from tdem.simulation import Simulation
+    from tdem.state import Control, State
+
+    runtime.init(args.arch)
+    import taichi as ti
+
+    rng = np.random.default_rng(args.seed)
+    radius = rng.uniform(0.9e-3, 1.6e-3, args.n)
+    porosity = 0.40
+    box = (generate.solid_volume(radius) / (1 - porosity)) ** (1 / 3)
+    domain = generate.Box((-box / 2, -box / 2, 0.0), (box / 2, box / 2, box))
+    cfg = config.load_text(build_config_text(box, box))
+    scale = generate.initial_scale(radius, domain)
+    position = generate.place_on_lattice(radius, domain, scale, rng)
+    model = build_model(cfg, radius * scale, np.full(args.n, 2650.0))
+    state = State(model, position, np.zeros_like(position), np.zeros_like(position),
+                  np.array([f.point for f in cfg.facets]))
+    sim = Simulation(model, state, Control(np.zeros((6, 3))))
+
+    t0 = time.perf_counter()
+    sim.step(1)
+    compile_s = time.perf_counter() - t0
+    # Radius expansion in a few increments with calm, then settle under gravity.
+    increments = 6
+    t0 = time.perf_counter()
+    for _ in range(increments):
+        sim.scale_ball_radii((1.0 / scale) ** (1.0 / increments))
+        sim.step(300)
+    sim.step(args.settle)
+    prep_s = time.perf_counter() - t0
+
+    n = args.n
+    contacts_pp = 2.0 * sim.contact_count() / n
+    rebuilds0 = sim.search.rebuild_count
+    ti.sync()
+    t0 = time.perf_counter()
+    sim.step(args.steps)
+    ti.sync()
+    wall = time.perf_counter() - t0
+    rebuilds = sim.search.rebuild_count - rebuilds0
+
+    # Per-kernel cost, timed one launch at a time (includes launch overhead).
+    from tdem import contacts, integrate
+    s, m, c = sim.state, sim.model, sim.control
+    slots = s.slots
+    reps = 50
+
+    def timed(fn) -> float:
+        ti.sync()
+        start = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        ti.sync()
+        return (time.perf_counter() - start) / reps * 1e3
+
+    contact_ms = timed(lambda: contacts.compute_contacts(
+        s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_body, m.d_family_params, m.ball_count,
+        slots.count, slots.partner, slots.shear, slots.roll, slots.active, slots.force, slots.torque,
+        m.facet_count, s.facet_point, m.d_facet_normal, c.d_facet_velocity, s.facet_shear, s.facet_roll,
+        s.facet_active, s.facet_force, s.ball_force, s.ball_torque, m.dt))
+    state_copy = s.to_arrays()
+    integrate_ms = timed(lambda: integrate.gather_and_integrate(
+        s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force, s.ball_torque,
+        slots.force, slots.torque, s.reverse.count, s.reverse.slot, tuple(m.gravity), m.local_damping, m.dt,
+        s.net_force, s.reference_position, s.motion, m.facet_count, s.facet_point, c.d_facet_velocity))
+    rebuild_ms = timed(sim.rebuild)
+    sim.restore(state_copy)
+
+    step_ms = wall / args.steps * 1e3
+    print(f"machine: {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores, arch={args.arch}")
+    print(f"balls: {n}, box {box * 1e3:.1f} mm, slots/ball {slots.slots}, contacts per particle {contacts_pp:.2f}")
+    print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s")
+    print(f"per step {step_ms:.3f} ms over {args.steps} steps, {rebuilds} rebuilds")
+    print(f"  contact kernel {contact_ms:.3f} ms, gather+integrate {integrate_ms:.3f} ms, "
+          f"one rebuild {rebuild_ms:.3f} ms (amortised {rebuild_ms * rebuilds / args.steps:.3f} ms/step)")
+    print(f"particle-steps/s: {n * args.steps / wall:.3e}  (N={n}, contacts/particle={contacts_pp:.2f}, "
+          f"arch={args.arch})")
+
+
+if __name__ == "__main__":
+    main()
