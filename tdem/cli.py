@@ -1,4 +1,4 @@
-"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``.
+"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem render RUN_DIR``.
 
 Exit codes (design.md output contract): 0 success, 2 bad config (the message
 names the key), 1 a run that failed (the message names stage, step and cause).
@@ -21,21 +21,6 @@ def default_config_text() -> str:
     return resources.files("tdem").joinpath("default.toml").read_text()
 
 
-class TrajectorySink:
-    """Records the listed balls' positions, velocities and spins to /trajectory."""
-
-    def __init__(self, writer):
-        self.writer = writer
-
-    def record(self, run, stage_index: int) -> None:
-        s, b = run.sim.state, run.sim.model.ball_count
-        self.writer.append_trajectory(run.sim.time, s.position.to_numpy()[:b], s.velocity.to_numpy()[:b],
-                                      s.spin.to_numpy()[:b])
-
-    def close(self) -> None:
-        pass
-
-
 def _run(args: argparse.Namespace) -> int:
     try:
         if args.config is None:
@@ -46,16 +31,38 @@ def _run(args: argparse.Namespace) -> int:
         print(f"tdem: {err}", file=sys.stderr)
         return EXIT_BAD_CONFIG
 
-    from . import io, runtime, simulation, stages  # Taichi loads only for a valid config
+    from . import io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
 
     arch = runtime.init(config.simulation.arch)
     out = Path(args.out)
-    sim = simulation.from_config(config)
     stage_list = stages.build_stages(config)
     names = tuple(s.name for s in stage_list)
     writer = io.ResultsWriter(out / "results.h5", config_text=config.source_text, arch=arch, stage_names=names)
-    sinks = [TrajectorySink(writer)] if config.balls and config.output.trajectory else []
-    run = stages.Run(sim=sim, sinks=sinks, stage_names=names)
+    sinks: list = [sink_types.ProgressSink()]
+    if config.specimen is not None:
+        sim, spec = specimen.build_specimen(config)
+        recorder = sink_types.Recorder()
+        sinks.append(sink_types.SeriesSink(writer, recorder, config.output.snapshot_every))
+        if args.rerun:
+            from .viz.rerun_log import RerunLogger
+
+            mode, url = args.rerun[0], (args.rerun[1] if len(args.rerun) > 1 else None)
+            logger = RerunLogger(out, mode=mode, url=url, port=args.rerun_port, color_by=args.color_by,
+                                 forces=args.forces, specimen_radius=spec.radius,
+                                 specimen_height=spec.mould_height)
+            print(f"tdem: rerun {logger.mode} -> {logger.path}" + (f", viewer URL {logger.url}" if logger.url else ""),
+                  file=sys.stderr)
+            sinks.append(sink_types.VizSink(logger, recorder, args.log_every))
+        if args.frame_every:
+            from .viz.frames import FrameWriter
+
+            sinks.append(sink_types.VizSink(FrameWriter(out, every=1, color_by=args.color_by), recorder,
+                                            args.frame_every))
+    else:
+        sim, spec = simulation.from_config(config), None
+        if config.output.trajectory:
+            sinks.append(sink_types.TrajectorySink(writer))
+    run = stages.Run(sim=sim, sinks=sinks, stage_names=names, config=config, specimen=spec)
     try:
         stages.run_stages(run, stage_list)
     except stages.RunFailed as err:
@@ -78,10 +85,51 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--out", default="runs/latest", help="output directory (default runs/latest)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config value, e.g. --set contact.ball_ball.fric=0.5")
+    run.add_argument("--rerun", nargs="+", metavar=("MODE", "URL"),
+                     help="rerun logging: 'save' (DIR/tdem.rrd), 'serve' (gRPC on 127.0.0.1, also saves) "
+                          "or 'connect URL' (falls back to saving if nothing listens)")
+    run.add_argument("--rerun-port", type=int, default=9876, help="port for --rerun serve")
+    run.add_argument("--log-every", type=int, default=5000, help="steps between rerun logs")
+    run.add_argument("--frame-every", type=int, default=0, help="steps between PNG frames in DIR/frames (0: none)")
+    run.add_argument("--color-by", default="displacement", choices=("displacement", "velocity", "stage"),
+                     help="particle colour in rerun and frames")
+    run.add_argument("--forces", default="all", choices=("all", "above_mean", "none"),
+                     help="which contact forces rerun logs")
+    render = sub.add_parser("render", help="render PNG frames (and an animation) from a run's snapshots")
+    render.add_argument("run_dir", help="a directory holding results.h5")
+    render.add_argument("--animate", action="store_true", help="also assemble an animation per view")
+    render.add_argument("--fps", type=float, default=5.0)
+    render.add_argument("--resolution", default="1280x720", help="WIDTHxHEIGHT")
     args = parser.parse_args(argv)
     if args.command == "run":
+        if args.rerun and (args.rerun[0] not in ("save", "serve", "connect")
+                           or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
+            print("tdem: --rerun: expected 'save', 'serve' or 'connect URL'", file=sys.stderr)
+            return EXIT_BAD_CONFIG
         return _run(args)
-    return EXIT_BAD_CONFIG
+    return _render(args)
+
+
+def _render(args: argparse.Namespace) -> int:
+    results = Path(args.run_dir) / "results.h5"
+    if not results.exists():
+        print(f"tdem: render: no results.h5 in {args.run_dir}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    try:
+        width, height = (int(v) for v in args.resolution.lower().split("x"))
+    except ValueError:
+        print(f"tdem: render --resolution: expected WIDTHxHEIGHT, got {args.resolution!r}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    from . import runtime
+    from .viz.frames import VIEWS, render_run
+
+    runtime.init("cpu")
+    output = render_run(args.run_dir, views=VIEWS, resolution=(width, height), animate=args.animate, fps=args.fps)
+    for view, paths in output.frames.items():
+        print(f"tdem: {len(paths)} {view} frames in {Path(args.run_dir) / 'frames'}")
+    for view, path in output.animations.items():
+        print(f"tdem: animation {path}")
+    return EXIT_OK
 
 
 if __name__ == "__main__":

@@ -123,6 +123,108 @@ class CycleStage:
 
 
 @dataclass(frozen=True, kw_only=True)
+class GenerateStage:
+    """Radius expansion to the specimen's target porosity in the mould (gravity off, rings held, top cap servoed)."""
+
+    kind: str = _f("generate", choices=("generate",))
+    name: str = _f("")
+    increments: int = _f(5, gt=0, doc="radius expansion increments")
+    cycles: int = _f(400, gt=0, doc="steps after each increment")
+    overlap_tolerance: float = _f(0.02, gt=0.0, doc="stop when max overlap / radius is below this [-]")
+    friction_factor: float = _f(0.0, min=0.0, max=1.0, doc="friction multiplier while expanding (PFC: 0)")
+    stress: float = _f(5.0e3, gt=0.0, doc="top-cap servo stress while expanding [Pa]")
+    max_steps: int = _f(200000, gt=0, doc="step budget")
+    record_every: int = _f(1000, gt=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SettleStage:
+    """Gravity on, until the mean unbalanced-force ratio falls below `ratio`."""
+
+    kind: str = _f("settle", choices=("settle",))
+    name: str = _f("")
+    ratio: float = _f(1.0e-2, gt=0.0, doc="mean unbalanced force / mean contact force [-]")
+    check_every: int = _f(200, gt=0)
+    max_steps: int = _f(200000, gt=0)
+    record_every: int = _f(1000, gt=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConsolidateStage:
+    """Top-cap servo to `stress`, held until stress and unbalanced force are steady."""
+
+    kind: str = _f("consolidate", choices=("consolidate",))
+    name: str = _f("")
+    stress: float = _f(200.0e3, gt=0.0, doc="target vertical stress [Pa]")
+    tolerance: float = _f(0.02, gt=0.0, lt=1.0, doc="relative stress tolerance [-]")
+    ratio: float = _f(1.0e-2, gt=0.0, doc="unbalanced-force ratio to call it steady [-]")
+    hold_steps: int = _f(2000, min=0, doc="steps the stress must stay in tolerance")
+    max_steps: int = _f(300000, gt=0)
+    record_every: int = _f(1000, gt=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShearStage:
+    """The bottom cap moves along a shear path; the top cap is servoed (drained) or held."""
+
+    kind: str = _f("shear", choices=("shear",))
+    name: str = _f("")
+    mode: str = _f("drained", choices=("drained", "constant_volume"))
+    path: str = _f("monotonic", choices=("monotonic", "cyclic", "circle", "oval", "figure8"))
+    direction_deg: float = _f(0.0, doc="shear direction from +x in the x-y plane [deg]")
+    strain_rate: float = _f(1.0, gt=0.0, doc="shear strain rate along the path [1/s]")
+    target_strain: float = _f(0.40, gt=0.0, doc="monotonic: stop at this shear strain [-]")
+    amplitude: float = _f(0.05, gt=0.0, doc="cyclic/bidirectional paths: strain amplitude [-]")
+    cycles: float = _f(1.0, gt=0.0, doc="cyclic/bidirectional paths: number of cycles")
+    stress: float = _f(0.0, min=0.0, doc="drained vertical stress [Pa]; 0 keeps the consolidation target")
+    max_steps: int = _f(2000000, gt=0)
+    record_every: int = _f(2000, gt=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GradingConfig:
+    """Sieve curve (mass percent passing) and a grain-size scale factor."""
+
+    sieve_size: tuple[float, ...] = _f((0.60e-3, 0.71e-3, 0.85e-3, 1.00e-3, 1.18e-3), doc="diameters [m]")
+    percent_passing: tuple[float, ...] = _f((0.0, 12.0, 45.0, 80.0, 100.0), doc="[%]")
+    scale: float = _f(2.335, gt=0.0, doc="multiplies every diameter (2.335: ~14,061 balls in the paper's mould)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SpecimenConfig:
+    """The cylindrical specimen: mould, grading and generation porosity (paper defaults)."""
+
+    diameter: float = _f(0.070, gt=0.0, doc="[m]")
+    mould_height: float = _f(0.022, gt=0.0, doc="generation height [m]")
+    ring_cover: float = _f(1.1, min=1.0, doc="ring stack height / mould height (room to relax) [-]")
+    porosity: float = _f(0.37, gt=0.0, lt=1.0, doc="generation target porosity [-]")
+    particle_count: int = _f(0, min=0, doc="0 derives it from porosity, mould volume and grading")
+    density: float = _f(2650.0, gt=0.0, doc="[kg/m^3]")
+    grading: GradingConfig = field(default_factory=GradingConfig)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RingConfig:
+    """The lateral ring stack: rigid rings free in x-y, fixed in z, no ring-ring contact."""
+
+    kind: str = _f("pebble", choices=("pebble", "smooth"), doc="clump of pebbles (paper) or exact cylinder band")
+    height: float = _f(1.16e-3, gt=0.0, doc="[m]")
+    thickness: float = _f(2.0e-3, gt=0.0, doc="radial thickness, for the ring mass [m]")
+    density: float = _f(7850.0, gt=0.0, doc="steel [kg/m^3]")
+    pebble_radius: float = _f(0.0, min=0.0, doc="0 = half the ring height")
+    pebble_spacing: float = _f(0.0, min=0.0, doc="centre distance along the ring; 0 = one pebble radius")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServoConfig:
+    """Top-cap servo (PFC wall servo: v = G (sigma_target - sigma), G = gain A / (K dt))."""
+
+    gain: float = _f(0.5, gt=0.0, max=1.0, doc="relaxation factor alpha [-]")
+    max_velocity: float = _f(0.05, gt=0.0, doc="[m/s]")
+    every: int = _f(10, gt=0, doc="steps between servo updates")
+
+
+@dataclass(frozen=True, kw_only=True)
 class OutputConfig:
     """What is written to DIR/results.h5."""
 
@@ -130,8 +232,9 @@ class OutputConfig:
     snapshot_every: int = _f(0, min=0, doc="steps between /snapshots groups; 0 = only at stage ends")
 
 
-STAGE_KINDS: dict[str, type] = {"cycle": CycleStage}
-StageConfig = CycleStage
+STAGE_KINDS: dict[str, type] = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,
+                                 "consolidate": ConsolidateStage, "shear": ShearStage}
+StageConfig = CycleStage | GenerateStage | SettleStage | ConsolidateStage | ShearStage
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -143,6 +246,9 @@ class Config:
     contact: ContactConfig = field(default_factory=ContactConfig)
     neighbors: NeighborConfig = field(default_factory=NeighborConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    specimen: SpecimenConfig | None = None
+    ring: RingConfig = field(default_factory=RingConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
     balls: tuple[BallConfig, ...] = ()
     facets: tuple[FacetConfig, ...] = ()
     stages: tuple[StageConfig, ...] = ()
@@ -212,7 +318,7 @@ def _build_value(tp: Any, value: Any, path: str, meta: dict, problems: list[str]
 
 
 def _build_item(tp: Any, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
-    if tp is StageConfig or tp in STAGE_KINDS.values():
+    if tp is StageConfig:
         kind = value.get("kind") if isinstance(value, dict) else None
         if kind not in STAGE_KINDS:
             problems.append(f"{path}.kind: must be one of {list(STAGE_KINDS)}, got {kind!r}")
@@ -260,6 +366,28 @@ def _check_whole(config: Config, problems: list[str]) -> None:
             problems.append(f"facets[{i}].normal: must be non-zero")
     if not config.stages:
         problems.append("stages: at least one [[stages]] entry is required")
+    specimen_kinds = {"generate", "settle", "consolidate", "shear"}
+    if config.specimen is None:
+        for i, stage in enumerate(config.stages):
+            if stage.kind in specimen_kinds:
+                problems.append(f"stages[{i}].kind: {stage.kind!r} needs a [specimen] section")
+        if not config.balls:
+            problems.append("balls: a config needs [[balls]] or a [specimen] section")
+    else:
+        if config.balls:
+            problems.append("balls: give either [[balls]] or a [specimen], not both")
+        kinds = [s.kind for s in config.stages]
+        if kinds and kinds[0] != "generate":
+            problems.append("stages[0].kind: a specimen run starts with a 'generate' stage")
+        for name in ("cap_top", "cap_bottom"):
+            if name in [f.name for f in config.facets]:
+                problems.append(f"facets: {name!r} is made by the specimen; do not list it")
+        grading = config.specimen.grading
+        if len(grading.sieve_size) != len(grading.percent_passing):
+            problems.append("specimen.grading.percent_passing: needs one value per sieve_size")
+        ring = config.ring
+        if ring.pebble_radius and ring.pebble_radius < 0.5 * ring.height:
+            problems.append("ring.pebble_radius: must be >= half the ring height, or rows leave gaps")
 
 
 def _normalised(config: Config) -> Config:

@@ -14,6 +14,7 @@ import numpy as np
 import taichi as ti
 
 from . import laws
+from .boundaries import RingGeometry
 from .config import Config, ContactFamilyConfig
 
 # Rows of Model.family_params.
@@ -47,6 +48,7 @@ class Model:
     facet_names: names of the planes, in facet index order.
     facet_normal: (F, 3) f64 unit normals pointing into the domain.
     dt [s], gravity (3,) [m/s^2], local_damping [-], skin [m].
+    rings: the clump-ring stack whose pebbles follow the balls, or None.
     """
 
     ball_count: int
@@ -62,8 +64,12 @@ class Model:
     local_damping: float
     skin: float
     initial_slots: int
+    rings: "RingGeometry | None" = None
 
     def __post_init__(self) -> None:
+        if self.rings is not None:
+            self.d_pebble_offset = _nd_vec3(self.rings.pebble_offset)
+            self.d_ring_mass = _nd_f64(self.rings.mass)
         self.d_radius = _nd_f64(self.radius)
         self.d_mass = _nd_f64(self.mass)
         self.d_inertia = _nd_f64(self.inertia)
@@ -113,23 +119,25 @@ def default_skin(radius: np.ndarray) -> float:
 
 
 def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarray, *,
-                pebble_radius: np.ndarray | None = None, pebble_body: np.ndarray | None = None,
-                pebble_body_mass: np.ndarray | None = None) -> Model:
-    """Build the static model for balls (and optional ring pebbles)."""
+                rings: RingGeometry | None = None, facet_names: tuple[str, ...] | None = None,
+                facet_normal: np.ndarray | None = None) -> Model:
+    """Build the static model for balls (and the pebbles of optional rings)."""
     ball_radius = np.asarray(ball_radius, np.float64)
     ball_mass = sphere_mass(ball_radius, ball_density)
     radius, mass, inertia, body = [ball_radius], [ball_mass], [0.4 * ball_mass * ball_radius**2], \
         [np.full(len(ball_radius), -1, np.int32)]
-    if pebble_radius is not None and len(pebble_radius):
-        pebble_body = np.asarray(pebble_body, np.int32)
-        radius.append(np.asarray(pebble_radius, np.float64))
-        mass.append(np.asarray(pebble_body_mass, np.float64)[pebble_body])
-        inertia.append(np.zeros(len(pebble_radius)))
-        body.append(pebble_body)
+    if rings is not None:
+        pebbles = len(rings.pebble_ring)
+        radius.append(np.full(pebbles, rings.pebble_radius))
+        mass.append(rings.mass[rings.pebble_ring])
+        inertia.append(np.zeros(pebbles))
+        body.append(rings.pebble_ring.astype(np.int32))
     contact = config.contact
     families = np.array([family_row(contact.ball_ball), family_row(contact.ball_facet),
                          family_row(contact.ball_pebble)], np.float64)
-    facets = config.facets
+    if facet_names is None:
+        facet_names = tuple(f.name for f in config.facets)
+        facet_normal = np.array([f.normal for f in config.facets], np.float64)
     return Model(
         ball_count=len(ball_radius),
         radius=np.concatenate(radius),
@@ -137,13 +145,14 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         inertia=np.concatenate(inertia),
         body=np.concatenate(body),
         family_params=families,
-        facet_names=tuple(f.name for f in facets),
-        facet_normal=np.array([f.normal for f in facets], np.float64).reshape(-1, 3),
+        facet_names=tuple(facet_names),
+        facet_normal=np.asarray(facet_normal, np.float64).reshape(-1, 3),
         dt=config.simulation.dt,
         gravity=np.array(config.simulation.gravity, np.float64),
         local_damping=config.damping.local,
         skin=config.neighbors.skin or default_skin(ball_radius),
         initial_slots=config.neighbors.slots or 12,
+        rings=rings,
     )
 
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import contacts, integrate, neighbors
+from . import boundaries, contacts, integrate, neighbors
 from .config import Config
 from .model import Model, build_model
 from .state import Control, State
@@ -29,7 +29,6 @@ class Simulation:
         self.state = state
         self.control = control
         self.search = neighbors.NeighborSearch(model.particle_count, float(model.radius.max()), model.skin)
-        self._gravity = tuple(float(g) for g in model.gravity)
         self._facet_load = ti.Vector.ndarray(3, ti.f64, shape=max(model.facet_count, 1))
 
     @property
@@ -74,8 +73,14 @@ class Simulation:
             integrate.gather_and_integrate(
                 s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
                 s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
-                self._gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
+                c.gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
                 m.facet_count, s.facet_point, c.d_facet_velocity)
+            if m.rings is not None:
+                boundaries.advance_rings(
+                    s.position, s.velocity, slots.force, s.reverse.count, s.reverse.slot, m.ball_count,
+                    m.rings.count, len(m.rings.pebble_ring) // m.rings.count, m.d_pebble_offset,
+                    s.ring_position, s.ring_velocity, m.d_ring_mass, s.ring_force, int(c.rings_free),
+                    m.local_damping, m.dt, s.reference_position, s.motion)
             s.steps_to_check -= 1
             s.step += 1
 
@@ -88,6 +93,11 @@ class Simulation:
         m.radius, m.mass, m.inertia = (a.to_numpy()[:p] for a in (m.d_radius, m.d_mass, m.d_inertia))
         self.search.min_cell = 2.0 * float(m.radius.max()) + m.skin
         s.needs_rebuild = True
+
+    def set_friction(self, family_params: np.ndarray) -> None:
+        """Replace the contact-family table (e.g. frictionless radius expansion), (3, 7) f64."""
+        self.model.family_params = np.array(family_params, np.float64)
+        self.model.d_family_params.from_numpy(self.model.family_params)
 
     def unbalanced_force_ratio(self) -> float:
         """Mean |unbalanced force| over mean |contact force| (PFC mech.ratio.avg analogue) [-]."""
@@ -125,5 +135,6 @@ def from_config(config: Config) -> Simulation:
     state = State(model, np.array([b.position for b in balls]), np.array([b.velocity for b in balls]),
                   np.array([b.angular_velocity for b in balls]),
                   np.array([f.point for f in config.facets]).reshape(-1, 3))
-    control = Control(np.array([f.velocity for f in config.facets]).reshape(-1, 3))
+    control = Control(np.array([f.velocity for f in config.facets]).reshape(-1, 3),
+                      gravity=tuple(config.simulation.gravity))
     return Simulation(model, state, control)

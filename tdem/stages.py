@@ -7,7 +7,8 @@ it is done, and has a step budget; running out of budget is a failure
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -33,34 +34,62 @@ class Sink(Protocol):
 
 @dataclass
 class Run:
-    """What stages and sinks share: the simulation and where output goes."""
+    """What stages and sinks share: the simulation, the specimen and where output goes.
+
+    vertical_target [Pa]: the last consolidation target (drained shear keeps it);
+    height_reference [m]: H0 at the end of consolidation; shear_start: (3,) bottom-cap
+    point when shear began; shear_direction [rad]; shear_signed: project on it.
+    """
 
     sim: Simulation
     sinks: list
     stage_names: tuple[str, ...]
+    config: object = None
+    specimen: object = None
+    vertical_target: float = 0.0
+    height_reference: float | None = None
+    shear_start: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shear_direction: float = 0.0
+    shear_signed: bool = True
+    stage_index: int = 0
+    stages: list = field(default_factory=list)
+    stage_start_position: np.ndarray | None = None
 
 
-class CycleStage:
-    """Plain time stepping for a fixed number of steps."""
+class Stage:
+    """Common bookkeeping: name, budget, record interval, steps taken."""
 
     def __init__(self, config):
         self.name = config.name or config.kind
-        self.steps = config.steps
         self.record_every = config.record_every
-        self.budget = config.steps
+        self.budget = getattr(config, "max_steps", getattr(config, "steps", 0))
+        self.config = config
         self._start = 0
 
-    def setup(self, run: Run) -> None:
+    def setup(self, run: "Run") -> None:
         self._start = run.sim.state.step
 
-    def steps_until_update(self, run: Run) -> int:
-        return self.steps - (run.sim.state.step - self._start)
+    def taken(self, run: "Run") -> int:
+        return run.sim.state.step - self._start
 
-    def update(self, run: Run) -> None:
+    def steps_until_update(self, run: "Run") -> int:
+        return self.record_every
+
+    def update(self, run: "Run") -> None:
         pass
 
+    def progress(self, run: "Run") -> str:
+        return ""
+
+
+class CycleStage(Stage):
+    """Plain time stepping for a fixed number of steps."""
+
+    def steps_until_update(self, run: Run) -> int:
+        return self.config.steps - self.taken(run)
+
     def done(self, run: Run) -> bool:
-        return run.sim.state.step - self._start >= self.steps
+        return self.taken(run) >= self.config.steps
 
 
 def check_state(sim: Simulation) -> str | None:
@@ -77,8 +106,11 @@ def check_state(sim: Simulation) -> str | None:
 def run_stages(run: Run, stages: list) -> None:
     """Run each stage to completion, recording every stage.record_every steps."""
     sim = run.sim
+    run.stages = stages
     for index, stage in enumerate(stages):
+        run.stage_index = index
         stage.setup(run)
+        run.stage_start_position = sim.state.position.to_numpy()[: sim.model.ball_count]
         start = sim.state.step
         if index == 0:
             _record(run, index)
@@ -95,10 +127,35 @@ def run_stages(run: Run, stages: list) -> None:
                 raise RunFailed(stage.name, sim.state.step, str(err)) from None
             stage.update(run)
             if (sim.state.step - start) % stage.record_every == 0 or stage.done(run):
-                cause = check_state(sim)
+                cause = check_state(sim) or (run.specimen is not None and escaped(run))
                 if cause:
+                    _record(run, index)
                     raise RunFailed(stage.name, sim.state.step, cause)
                 _record(run, index)
+        for sink in run.sinks:
+            if hasattr(sink, "stage_end"):
+                sink.stage_end(run, index)
+
+
+def escaped(run: Run) -> str | None:
+    """A cause of failure if balls left the specimen: past the ring face or the caps."""
+    from .specimen import CAP_BOTTOM, CAP_TOP
+
+    sim, rings = run.sim, run.specimen.rings
+    b = sim.model.ball_count
+    x = sim.state.position.to_numpy()[:b]
+    r = sim.model.radius[:b]
+    caps = sim.state.facet_point.to_numpy()
+    ring_xy = sim.state.ring_position.to_numpy()[: rings.count, :2]
+    ring = np.clip(np.floor(x[:, 2] / rings.height).astype(int), 0, rings.count - 1)
+    radial = np.linalg.norm(x[:, :2] - ring_xy[ring], axis=1)
+    out = (radial > rings.inner_radius + 0.5 * r) | (x[:, 2] < caps[CAP_BOTTOM][2] - r) \
+        | (x[:, 2] > caps[CAP_TOP][2] + r)
+    count = int(out.sum())
+    if count:
+        first = int(np.flatnonzero(out)[0])
+        return f"{count} balls left the specimen (first: ball {first} at {np.round(x[first] * 1e3, 3).tolist()} mm)"
+    return None
 
 
 def _record(run: Run, stage_index: int) -> None:
@@ -106,7 +163,256 @@ def _record(run: Run, stage_index: int) -> None:
         sink.record(run, stage_index)
 
 
-STAGES = {"cycle": CycleStage}
+def cap_state(run: Run) -> tuple[float, float, float]:
+    """(vertical stress [Pa], height [m], summed top-cap contact stiffness [N/m])."""
+    from . import boundaries
+    from .specimen import CAP_BOTTOM, CAP_TOP
+
+    sim = run.sim
+    load = sim.facet_loads()
+    points = sim.state.facet_point.to_numpy()
+    emod = float(sim.model.family_params[1, 0])
+    stiffness = boundaries.facet_contact_stiffness(sim.state.facet_active, sim.model.d_radius,
+                                                   sim.model.ball_count, CAP_TOP, emod)
+    return float(load[CAP_TOP][2] / run.specimen.area), float(points[CAP_TOP][2] - points[CAP_BOTTOM][2]), stiffness
+
+
+class Servo:
+    """Top-cap stress servo, updated every `servo.every` steps (tdem.boundaries.servo_velocity)."""
+
+    def __init__(self, config):
+        self.config = config
+        self.stress = 0.0
+        self.height = 0.0
+
+    def update(self, run: Run, target: float) -> None:
+        from . import boundaries
+        from .specimen import CAP_TOP
+
+        self.stress, self.height, stiffness = cap_state(run)
+        cfg = self.config
+        v = boundaries.servo_velocity(target, self.stress, run.specimen.area, stiffness, gain=cfg.gain,
+                                      interval_steps=cfg.every, dt=run.sim.model.dt, max_velocity=cfg.max_velocity)
+        run.sim.control.set_facet_velocity(CAP_TOP, np.array([0.0, 0.0, v]))
+
+
+def max_overlap_ratio(sim: Simulation) -> float:
+    """Largest contact overlap / smaller radius over ball contacts [-]."""
+    m, s = sim.model, sim.state
+    b = m.ball_count
+    active = s.slots.active.to_numpy()[:b] == 1
+    rows, cols = np.nonzero(active)
+    if not len(rows):
+        return 0.0
+    partner = s.slots.partner.to_numpy()[:b][rows, cols]
+    pos = s.position.to_numpy()
+    overlap = m.radius[rows] + m.radius[partner] - np.linalg.norm(pos[partner] - pos[rows], axis=1)
+    return float(np.max(overlap / np.minimum(m.radius[rows], m.radius[partner])))
+
+
+class GenerateStage(Stage):
+    """Radius expansion in `increments` steps to the sampled radii, then relax overlaps."""
+
+    def setup(self, run: Run) -> None:
+        super().setup(run)
+        run.sim.control.gravity = (0.0, 0.0, 0.0)
+        run.sim.control.rings_free = False
+        self.factor = (1.0 / run.specimen.initial_scale) ** (1.0 / self.config.increments)
+        # Frictionless expansion (PFC4 practice): friction would jam the packing
+        # far looser than the target porosity; working values return at the end.
+        from . import laws
+        self.working_params = run.sim.model.family_params.copy()
+        params = self.working_params.copy()
+        params[:, laws.FRIC] *= self.config.friction_factor
+        params[:, laws.RR_FRIC] *= self.config.friction_factor
+        run.sim.set_friction(params)
+        # The top cap holds a small stress instead of a fixed mould height, so
+        # the locked-in overlaps of a jammed expansion can relax.
+        self.servo = Servo(run.config.servo)
+        self.done_increments = 0
+        self.last_increment = run.sim.state.step
+        self.overlap = math.inf
+
+    def steps_until_update(self, run: Run) -> int:
+        to_increment = self.config.cycles - (run.sim.state.step - self.last_increment)
+        every = run.config.servo.every
+        return max(1, min(to_increment, every - self.taken(run) % every))
+
+    def update(self, run: Run) -> None:
+        self.servo.update(run, self.config.stress)
+        if run.sim.state.step - self.last_increment < self.config.cycles:
+            return
+        if self.done_increments < self.config.increments:
+            run.sim.scale_ball_radii(self.factor)
+            self.done_increments += 1
+            self.last_increment = run.sim.state.step
+        else:
+            self.overlap = max_overlap_ratio(run.sim)
+            self.last_increment = run.sim.state.step - self.config.cycles // 2
+
+    def done(self, run: Run) -> bool:
+        finished = self.done_increments == self.config.increments and self.overlap < self.config.overlap_tolerance
+        if finished:
+            from .specimen import CAP_TOP
+            run.sim.set_friction(self.working_params)
+            run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+        return finished
+
+    def progress(self, run: Run) -> str:
+        return (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
+                f"top cap {self.servo.stress / 1e3:.1f} kPa")
+
+
+class SettleStage(Stage):
+    """Gravity on; done when the mean unbalanced-force ratio is below `ratio`."""
+
+    def setup(self, run: Run) -> None:
+        super().setup(run)
+        run.sim.control.gravity = tuple(float(g) for g in run.sim.model.gravity)
+        run.sim.control.rings_free = False
+        self.ratio = math.inf
+
+    def steps_until_update(self, run: Run) -> int:
+        every = self.config.check_every
+        return every - self.taken(run) % every
+
+    def update(self, run: Run) -> None:
+        if self.taken(run) % self.config.check_every == 0:
+            self.ratio = run.sim.unbalanced_force_ratio()
+
+    def done(self, run: Run) -> bool:
+        return self.ratio < self.config.ratio
+
+    def progress(self, run: Run) -> str:
+        return f"unbalanced ratio {self.ratio:.3g}"
+
+
+class ConsolidateStage(Stage):
+    """Top-cap servo to the target stress; done when held within tolerance and steady."""
+
+    def setup(self, run: Run) -> None:
+        super().setup(run)
+        run.sim.control.gravity = tuple(float(g) for g in run.sim.model.gravity)
+        run.sim.control.rings_free = True
+        run.vertical_target = self.config.stress
+        self.servo = Servo(run.config.servo)
+        self.in_tolerance_since: int | None = None
+        self.ratio = math.inf
+
+    def steps_until_update(self, run: Run) -> int:
+        every = run.config.servo.every
+        return every - self.taken(run) % every
+
+    def update(self, run: Run) -> None:
+        self.servo.update(run, self.config.stress)
+        step = run.sim.state.step
+        if abs(self.servo.stress - self.config.stress) <= self.config.tolerance * self.config.stress:
+            if self.in_tolerance_since is None:
+                self.in_tolerance_since = step
+            held = step - self.in_tolerance_since
+            if held >= self.config.hold_steps and held % 500 < run.config.servo.every:
+                self.ratio = run.sim.unbalanced_force_ratio()
+        else:
+            self.in_tolerance_since = None
+
+    def done(self, run: Run) -> bool:
+        if self.in_tolerance_since is None or self.ratio >= self.config.ratio:
+            return False
+        run.height_reference = self.servo.height
+        return True
+
+    def progress(self, run: Run) -> str:
+        return f"vertical stress {self.servo.stress / 1e3:.1f} kPa"
+
+
+def shear_path(kind: str, amplitude: float):
+    """Strain path gamma(phi) -> (along, across) the shear direction, and its derivative."""
+    a = amplitude
+    paths = {
+        "cyclic": (lambda p: (a * math.sin(p), 0.0), lambda p: (a * math.cos(p), 0.0)),
+        "circle": (lambda p: (a * math.sin(p), a * (1 - math.cos(p))), lambda p: (a * math.cos(p), a * math.sin(p))),
+        "oval": (lambda p: (a * math.sin(p), 0.5 * a * (1 - math.cos(p))),
+                 lambda p: (a * math.cos(p), 0.5 * a * math.sin(p))),
+        "figure8": (lambda p: (a * math.sin(p), 0.5 * a * math.sin(2 * p)),
+                    lambda p: (a * math.cos(p), a * math.cos(2 * p))),
+    }
+    return paths[kind]
+
+
+class ShearStage(Stage):
+    """Bottom cap along the shear path at the strain rate; top cap servoed (drained) or held."""
+
+    def setup(self, run: Run) -> None:
+        from .specimen import CAP_BOTTOM
+
+        super().setup(run)
+        cfg = self.config
+        run.sim.control.gravity = tuple(float(g) for g in run.sim.model.gravity)
+        run.sim.control.rings_free = True
+        self.target = cfg.stress or run.vertical_target
+        self.servo = Servo(run.config.servo)
+        self.servo.update(run, self.target)
+        if cfg.mode == "constant_volume":
+            from .specimen import CAP_TOP
+            run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+        if run.height_reference is None:
+            run.height_reference = self.servo.height
+        run.shear_start = run.sim.state.facet_point.to_numpy()[CAP_BOTTOM].copy()
+        run.shear_direction = math.radians(cfg.direction_deg)
+        run.shear_signed = cfg.path in ("monotonic", "cyclic")
+        self.along = np.array([math.cos(run.shear_direction), math.sin(run.shear_direction), 0.0])
+        self.across = np.array([-self.along[1], self.along[0], 0.0])
+        if cfg.path != "monotonic":
+            _, rate = shear_path(cfg.path, cfg.amplitude)
+            phis = np.linspace(0.0, 2 * math.pi, 2001)
+            speeds = [math.hypot(*rate(p)) for p in phis]
+            length = float(np.trapezoid(speeds, phis))
+            self.omega = 2 * math.pi * cfg.strain_rate / length  # mean path speed = strain rate
+        self.strain = 0.0
+        self._set_cap_velocity(run)
+
+    def _phase(self, run: Run) -> float:
+        return self.omega * self.taken(run) * run.sim.model.dt
+
+    def _set_cap_velocity(self, run: Run) -> None:
+        from .specimen import CAP_BOTTOM
+
+        cfg = self.config
+        if cfg.path == "monotonic":
+            rate_along, rate_across = cfg.strain_rate, 0.0
+        else:
+            _, rate = shear_path(cfg.path, cfg.amplitude)
+            d_along, d_across = rate(self._phase(run))
+            rate_along, rate_across = d_along * self.omega, d_across * self.omega
+        height = self.servo.height
+        run.sim.control.set_facet_velocity(CAP_BOTTOM, height * (rate_along * self.along + rate_across * self.across))
+
+    def steps_until_update(self, run: Run) -> int:
+        every = run.config.servo.every
+        return every - self.taken(run) % every
+
+    def update(self, run: Run) -> None:
+        from .specimen import CAP_BOTTOM
+
+        if self.config.mode == "drained":
+            self.servo.update(run, self.target)
+        else:
+            self.servo.stress, self.servo.height, _ = cap_state(run)
+        bottom = run.sim.state.facet_point.to_numpy()[CAP_BOTTOM]
+        self.strain = float((bottom - run.shear_start) @ self.along / self.servo.height)
+        self._set_cap_velocity(run)
+
+    def done(self, run: Run) -> bool:
+        if self.config.path == "monotonic":
+            return self.strain >= self.config.target_strain
+        return self._phase(run) >= 2 * math.pi * self.config.cycles
+
+    def progress(self, run: Run) -> str:
+        return f"shear strain {100 * self.strain:.2f} %, vertical stress {self.servo.stress / 1e3:.1f} kPa"
+
+
+STAGES = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,
+          "consolidate": ConsolidateStage, "shear": ShearStage}
 
 
 def build_stages(config) -> list:

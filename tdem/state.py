@@ -43,12 +43,15 @@ class State:
     slots: the ball-ball/ball-pebble contact list; reverse: its partner index.
     facet_point: (F,) vec3 f64 current point of each plane [m].
     facet_shear, facet_roll, facet_force: (B, F) vec3 f64; facet_active: (B, F) i32.
+    ring_position, ring_velocity, ring_force: (R,) vec3 f64 ring centre [m],
+    velocity [m/s] and the balls' resultant load on it [N].
     motion: (2,) f64 max displacement since rebuild, max speed since last check.
     step: steps taken; steps_to_check: steps until the next rebuild check.
     """
 
     ARRAY_NAMES = ("position", "velocity", "spin", "reference_position", "facet_point",
-                   "facet_shear", "facet_roll", "facet_active", "facet_force", "motion")
+                   "facet_shear", "facet_roll", "facet_active", "facet_force", "motion",
+                   "ring_position", "ring_velocity")
 
     def __init__(self, model: Model, position: np.ndarray, velocity: np.ndarray, spin: np.ndarray,
                  facet_point: np.ndarray):
@@ -65,6 +68,14 @@ class State:
         self.facet_roll = _table(b, f, ti.f64, True)
         self.facet_force = _table(b, f, ti.f64, True)
         self.facet_active = _table(b, f, ti.i32, False)
+        rings = model.rings
+        ring_count = rings.count if rings is not None else 0
+        ring_centre = np.zeros((ring_count, 3))
+        if rings is not None:
+            ring_centre[:, 2] = rings.z_center
+        self.ring_position = _vec3(ring_count, ring_centre)
+        self.ring_velocity = _vec3(ring_count)
+        self.ring_force = _vec3(ring_count)
         self.motion = ti.ndarray(ti.f64, shape=2)
         self.motion.fill(0.0)
         self.slots = ContactSlots(b, model.initial_slots)
@@ -97,9 +108,11 @@ class State:
 
 @dataclass
 class Control:
-    """What stages set: facet velocities [m/s], (F, 3) on host and device."""
+    """What stages set: facet velocities (F, 3) [m/s], gravity (3,) [m/s^2], whether rings may move."""
 
     facet_velocity: np.ndarray
+    gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rings_free: bool = True
 
     def __post_init__(self) -> None:
         self.facet_velocity = np.asarray(self.facet_velocity, np.float64).reshape(-1, 3)

@@ -77,7 +77,7 @@ def main() -> None:
     model = build_model(cfg, radius * scale, np.full(args.n, 2650.0))
     state = State(model, position, np.zeros_like(position), np.zeros_like(position),
                   np.array([f.point for f in cfg.facets]))
-    sim = Simulation(model, state, Control(np.zeros((6, 3))))
+    sim = Simulation(model, state, Control(np.zeros((6, 3)), gravity=tuple(model.gravity)))
 
     t0 = time.perf_counter()
     sim.step(1)

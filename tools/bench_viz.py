@@ -1,6 +1,6 @@
 """Time the visualisation sinks on a paper-sized synthetic frame.
 
-14,000 spheres (r 0.8-1.0 mm on a jittered 1.77 mm lattice filling a 70 mm x
+14,000 spheres (r 0.8-1.0 mm on a jittered ~1.8 mm lattice filling a 70 mm x
 20 mm cylinder), 40,000 contact segments between lattice neighbours and 19
 rings, at 1280x720. Prints ms per cut-away render, force-network render, PNG
 save and rerun log call (save mode, temporary directory).
@@ -34,29 +34,28 @@ def synthetic_frame(n: int = 14_000, n_contacts: int = 40_000, n_rings: int = 19
     from tdem.viz.frames import rose_diagram
 
     rng = np.random.default_rng(seed)
-    spacing = (np.pi * SPECIMEN_RADIUS ** 2 * SPECIMEN_HEIGHT / n) ** (1 / 3)
-    axis = np.arange(-SPECIMEN_RADIUS, SPECIMEN_RADIUS, spacing)
+    inner = SPECIMEN_RADIUS - 0.001  # keeps lattice balls off the ring wall
+    spacing = (np.pi * inner ** 2 * SPECIMEN_HEIGHT / (1.03 * n)) ** (1 / 3)
+    axis = np.arange(-inner, inner + spacing, spacing)
     height = np.arange(0.5 * spacing, SPECIMEN_HEIGHT, spacing)
     grid = np.stack(np.meshgrid(axis, axis, height, indexing="ij"), axis=-1)
-    inside = np.hypot(grid[..., 0], grid[..., 1]) < SPECIMEN_RADIUS - 0.001
-    # Contacts join lattice neighbours along +x, +y, +z where both ends are inside.
+    inside = np.hypot(grid[..., 0], grid[..., 1]) < inner
+    # Keep the lowest n lattice points (the top layer ends up partly filled).
+    order = np.argsort(grid[..., 2][inside], kind="stable")[:n]
     index = np.full(inside.shape, -1)
-    index[inside] = np.arange(np.count_nonzero(inside))
+    flat = np.full(np.count_nonzero(inside), -1)
+    flat[order] = np.arange(len(order))
+    index[inside] = flat
+    position = grid[inside][order] + rng.uniform(-0.1, 0.1, (len(order), 3)) * spacing
+    # Contacts join lattice neighbours (axial and face-diagonal) where both ends are kept.
     pairs = []
-    for shift in ((1, 0, 0), (0, 1, 0), (0, 0, 1)):
+    for shift in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, 0, 1), (0, 1, 1)):
         a = index[: inside.shape[0] - shift[0], : inside.shape[1] - shift[1], : inside.shape[2] - shift[2]]
         b = index[shift[0]:, shift[1]:, shift[2]:]
         ok = (a >= 0) & (b >= 0)
         pairs.append(np.stack([a[ok], b[ok]], axis=1))
     pairs = np.concatenate(pairs)
-    position = grid[inside] + rng.uniform(-0.1, 0.1, (index.max() + 1, 3)) * spacing
-    chosen = rng.permutation(len(position))[:n]
-    renumber = np.full(len(position), -1)
-    renumber[chosen] = np.arange(len(chosen))
-    pairs = renumber[pairs]
-    pairs = pairs[np.all(pairs >= 0, axis=1)]
     pairs = pairs[rng.permutation(len(pairs))[:n_contacts]]
-    position = position[chosen]
     count = len(position)
     normal = position[pairs[:, 1]] - position[pairs[:, 0]]
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)

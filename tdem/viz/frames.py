@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tdem import analysis
 from tdem.viz.frame import Frame
 
 VIEWS = ("cutaway", "forces")
@@ -23,15 +24,15 @@ VIEWS = ("cutaway", "forces")
 
 def rose_diagram(normal: np.ndarray, normal_force: np.ndarray, bin_width_deg: float = 10.0
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Contact-normal rose in the x-z plane (design.md: folded to [0, 180), 10 deg bins).
+    """Contact-normal rose in the x-z plane as the three `Frame` arrays.
 
-    Each contact's orientation is atan2(n_z, n_x) of its normal projected onto
-    the x-z plane, folded to [0, 180) deg, so 90 deg is vertical. Contacts whose
-    normal has no x-z component (along y) have no orientation there and are
+    A thin adapter over `tdem.analysis.rose_diagram` (projection on the x-z
+    plane, shear along +x): orientation atan2(n_z, n_x) folded to [0, 180) deg,
+    so 90 deg is vertical; normals along y have no x-z orientation and are
     left out.
 
     Args:
-        normal: (C, 3) float64 unit contact normals.
+        normal: (C, 3) float64 contact normals.
         normal_force: (C,) float64 normal force magnitudes [N].
         bin_width_deg: bin width [deg]; must divide 180.
 
@@ -40,21 +41,9 @@ def rose_diagram(normal: np.ndarray, normal_force: np.ndarray, bin_width_deg: fl
         mean_force: (B,) float64 mean normal force of the contacts in each bin [N] (0 for an empty bin).
         density: (B,) float64 fraction of the binned contacts in each bin (all 0 without contacts).
     """
-    n_bins = int(round(180.0 / bin_width_deg))
-    if n_bins < 1 or not np.isclose(n_bins * bin_width_deg, 180.0):
-        raise ValueError(f"bin_width_deg must divide 180, got {bin_width_deg}")
-    normal = np.asarray(normal, dtype=np.float64).reshape(-1, 3)
-    normal_force = np.asarray(normal_force, dtype=np.float64).reshape(-1)
-    in_plane = np.hypot(normal[:, 0], normal[:, 2]) > 1e-12
-    angle = np.degrees(np.arctan2(normal[in_plane, 2], normal[in_plane, 0]))
-    # The modulo folds opposite normals together; `% n_bins` maps a rounding-induced 180.0 to bin 0.
-    index = np.floor(np.mod(angle, 180.0) / bin_width_deg).astype(np.int64) % n_bins
-    count = np.bincount(index, minlength=n_bins).astype(np.float64)
-    force_sum = np.bincount(index, weights=normal_force[in_plane], minlength=n_bins)
-    mean_force = np.divide(force_sum, count, out=np.zeros(n_bins), where=count > 0)
-    density = count / count.sum() if count.sum() > 0 else np.zeros(n_bins)
-    bin_deg = (np.arange(n_bins) + 0.5) * bin_width_deg
-    return bin_deg, mean_force, density
+    rose = analysis.rose_diagram(np.asarray(normal, dtype=np.float64).reshape(-1, 3), normal_force,
+                                 bin_width_deg=bin_width_deg)
+    return rose.bin_deg, rose.mean_force, rose.density
 
 
 # ----------------------------------------------------------------------------- results.h5 snapshots
@@ -87,7 +76,7 @@ def _series_scalars(h5, step: int) -> dict[str, float]:
     row = rows[-1]
     scalars = {}
     for name, data in series.items():
-        if name in ("step", "stage") or data.ndim != 1 or data.shape[0] != steps.shape[0]:
+        if name in ("step", "stage", "time") or data.ndim != 1 or data.shape[0] != steps.shape[0]:
             continue
         scalars[name] = float(data[row])
     return scalars

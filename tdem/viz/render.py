@@ -23,6 +23,7 @@ particle or segment count; there are no module-level fields.
 # No `from __future__ import annotations`: Taichi reads kernel annotations as objects.
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +42,18 @@ _NEAR_Z = 1e-9  # [m] segments with an end at or behind the eye plane are skippe
 _AMBIENT = 0.32
 _DIFFUSE = 0.72
 _SPECULAR = 0.28
-_SHININESS = 40.0
-# Light from the upper left, on the camera side (view space: x right, y up, z forward).
-_LIGHT = tuple(float(v) for v in np.array([-0.45, 0.6, -1.0]) / np.linalg.norm([-0.45, 0.6, -1.0]))
-_HALFWAY = tuple(float(v) for v in np.add(_LIGHT, (0.0, 0.0, -1.0)) / np.linalg.norm(np.add(_LIGHT, (0.0, 0.0, -1.0))))
+_SHININESS_LOG2 = 5  # Blinn-Phong exponent 2^5 = 32, by repeated squaring (ti.pow is slow)
+
+
+def _unit3(v) -> tuple[float, float, float]:
+    v = np.asarray(v, dtype=np.float64)
+    return tuple(float(x) for x in v / np.linalg.norm(v))
+
+
+# Light from the upper left, on the camera side (view space: x right, y up, z forward);
+# the Blinn-Phong half vector assumes the viewer along -z.
+_LIGHT = _unit3((-0.45, 0.6, -1.0))
+_HALFWAY = _unit3(np.add(_LIGHT, (0.0, 0.0, -1.0)))
 
 RING_COLOR = (150, 150, 150)
 CAP_COLOR = (70, 70, 70)
@@ -55,7 +64,7 @@ BACKGROUND = (255, 255, 255)
 
 # Anchor colours (RGB in [0, 1]) interpolated linearly into 256-entry tables.
 _ANCHORS = {
-    # matplotlib's viridis sampled at 0, 1/8, ..., 7/8, 15/16, 1.
+    # Approximately matplotlib's viridis at 0, 1/8, ..., 7/8, 15/16, 1 (values from memory, not copied).
     "viridis": ([0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875, 0.9375, 1.0],
                 [(0.267004, 0.004874, 0.329415), (0.282623, 0.140926, 0.457517),
                  (0.253935, 0.265254, 0.529983), (0.206756, 0.371758, 0.553117),
@@ -170,14 +179,15 @@ class Camera:
     @classmethod
     def for_specimen(cls, radius: float, height: float, *, resolution: tuple[int, int] = (1280, 720),
                      azimuth_deg: float = -45.0, elevation_deg: float = 25.0, fov_deg: float = 30.0,
-                     orthographic: bool = False, margin: float = 0.06) -> "Camera":
+                     orthographic: bool = False, margin_x: float = 0.13, margin_y: float = 0.08) -> "Camera":
         """Frame a cylinder of `radius` and `height` [m] standing on z = 0 on the z axis.
 
         The eye looks at the cylinder's mid-height from `azimuth_deg` (from +x
         towards +y; the default -45 puts it in the x > 0, y < 0 quadrant) and
         `elevation_deg` above the horizontal, at the distance where the
-        cylinder's outline just fits with `margin` (fraction of each image
-        side) left free on the tightest side.
+        cylinder's outline just fits inside the image less `margin_x` of its
+        width on each side and `margin_y` of its height at top and bottom
+        (room for the colour bar and the title).
         """
         width, height_px = resolution
         look_at = np.array([0.0, 0.0, 0.5 * height])
@@ -197,8 +207,8 @@ class Camera:
             if not orthographic and np.min(cam.to_view(outline)[:, 2]) <= 0.0:
                 return False
             px = cam.project(outline)
-            return bool(np.all((px[:, 0] >= margin * width) & (px[:, 0] <= (1 - margin) * width)
-                               & (px[:, 1] >= margin * height_px) & (px[:, 1] <= (1 - margin) * height_px)))
+            return bool(np.all((px[:, 0] >= margin_x * width) & (px[:, 0] <= (1 - margin_x) * width)
+                               & (px[:, 1] >= margin_y * height_px) & (px[:, 1] <= (1 - margin_y) * height_px)))
 
         # Bisection on the eye distance: the outline shrinks monotonically with distance.
         near, far = 0.0, 4.0 * math.hypot(radius, height)
@@ -293,14 +303,12 @@ def _pack(z, z_near, z_span, primitive):
 
 
 @ti.func
-def _pixel_box(lo_x, hi_x, lo_y, hi_y, width, height):
-    """Inclusive pixel index box [x0, x1] x [y0, y1] covering a continuous screen box, clamped to the image."""
+def _pixel_span(lo, hi, size):
+    """Inclusive pixel index range [i0, i1] covering the continuous interval [lo, hi], clamped to [0, size)."""
     big = 1.0e7  # keeps the float -> int casts in range for primitives far off screen
-    x0 = ti.max(0, ti.cast(ti.floor(ti.math.clamp(lo_x, -big, big)), ti.i32))
-    x1 = ti.min(width - 1, ti.cast(ti.floor(ti.math.clamp(hi_x, -big, big)), ti.i32))
-    y0 = ti.max(0, ti.cast(ti.floor(ti.math.clamp(lo_y, -big, big)), ti.i32))
-    y1 = ti.min(height - 1, ti.cast(ti.floor(ti.math.clamp(hi_y, -big, big)), ti.i32))
-    return ti.Vector([x0, x1, y0, y1])
+    i0 = ti.max(0, ti.cast(ti.floor(ti.math.clamp(lo, -big, big)), ti.i32))
+    i1 = ti.min(size - 1, ti.cast(ti.floor(ti.math.clamp(hi, -big, big)), ti.i32))
+    return ti.Vector([i0, i1])
 
 
 @ti.kernel
@@ -331,13 +339,15 @@ def _splat_spheres_kernel(center: _f64_2, radius: _f64_1, focal: ti.f64, cx: ti.
                              (c[1] * c[2] - qy) / den, (c[1] * c[2] + qy) / den])
             visible = 1
         if visible:
-            box = _pixel_box(cx + focal * ext[0], cx + focal * ext[1],
-                             cy - focal * ext[3], cy - focal * ext[2], width, height)
-            for py in range(box[2], box[3] + 1):
-                for px in range(box[0], box[1] + 1):
+            cols = _pixel_span(cx + focal * ext[0], cx + focal * ext[1], width)
+            rows = _pixel_span(cy - focal * ext[3], cy - focal * ext[2], height)
+            for py in range(rows[0], rows[1] + 1):
+                for px in range(cols[0], cols[1] + 1):
                     hit = _sphere_hit(_pixel_to_plane(px, py, focal, cx, cy), ortho, c, r)
                     if hit[3] > 0.0:
-                        ti.atomic_min(zbuf[py, px], _pack(hit[2], z_near, z_span, s))
+                        key = _pack(hit[2], z_near, z_span, s)
+                        if key < zbuf[py, px]:  # a plain read skips the atomic for occluded pixels
+                            ti.atomic_min(zbuf[py, px], key)
 
 
 @ti.kernel
@@ -352,13 +362,38 @@ def _splat_segments_kernel(segment: _f64_3, half_width: _f64_1, id_offset: ti.i3
             sa = _to_screen(a, ortho, focal, cx, cy)
             sb = _to_screen(b, ortho, focal, cx, cy)
             w = half_width[s]
-            box = _pixel_box(ti.min(sa[0], sb[0]) - w, ti.max(sa[0], sb[0]) + w,
-                             ti.min(sa[1], sb[1]) - w, ti.max(sa[1], sb[1]) + w, width, height)
-            for py in range(box[2], box[3] + 1):
-                for px in range(box[0], box[1] + 1):
-                    td = _closest_on_segment(ti.Vector([px + 0.5, py + 0.5]), sa, sb)
-                    if td[1] <= w:
-                        t = td[0]
+            # Walk the capsule along its major screen axis u and, per pixel column, only the
+            # span of the minor axis v it covers: a diagonal line's bounding box is mostly empty.
+            major = 0 if ti.abs(sb[0] - sa[0]) >= ti.abs(sb[1] - sa[1]) else 1
+            minor = 1 - major
+            u_lo, u_hi = ti.min(sa[major], sb[major]), ti.max(sa[major], sb[major])
+            slope = 0.0
+            if u_hi > u_lo:
+                slope = (sb[minor] - sa[minor]) / (sb[major] - sa[major])
+            # At a pixel centre's u the capsule spans the centre line +- w sqrt(1 + slope^2)
+            # (less over the round caps); only pixel centres are tested, so that is enough.
+            span = w * ti.sqrt(1.0 + slope * slope) + 1e-6
+            u_size = width if major == 0 else height
+            v_size = height if major == 0 else width
+            ab = sb - sa
+            inv_length2 = 0.0
+            if ab.dot(ab) > 0.0:
+                inv_length2 = 1.0 / ab.dot(ab)
+            w2 = w * w
+            u_range = _pixel_span(u_lo - w, u_hi + w, u_size)
+            for iu in range(u_range[0], u_range[1] + 1):
+                u_centre = ti.math.clamp(iu + 0.5, u_lo, u_hi)
+                v_centre = sa[minor] + slope * (u_centre - sa[major])
+                v_range = _pixel_span(v_centre - span, v_centre + span, v_size)
+                for iv in range(v_range[0], v_range[1] + 1):
+                    px, py = iu, iv
+                    if major == 1:
+                        px, py = iv, iu
+                    p = ti.Vector([px + 0.5, py + 0.5])
+                    t = ti.math.clamp((p - sa).dot(ab) * inv_length2, 0.0, 1.0)
+                    off = p - (sa + t * ab)
+                    d2 = off.dot(off)
+                    if d2 <= w2:
                         z = 0.0
                         world_half_width = 0.0  # tube radius at this depth [m]
                         if ortho:
@@ -368,9 +403,10 @@ def _splat_segments_kernel(segment: _f64_3, half_width: _f64_1, id_offset: ti.i3
                             z = 1.0 / ((1.0 - t) / a[2] + t / b[2])  # 1/z is linear in screen space
                             world_half_width = w * z / focal
                         # Depth of the tube's front surface, so lines sort correctly against spheres.
-                        u = td[1] / w
-                        z -= world_half_width * ti.sqrt(ti.max(0.0, 1.0 - u * u))
-                        ti.atomic_min(zbuf[py, px], _pack(z, z_near, z_span, id_offset + s))
+                        z -= world_half_width * ti.sqrt(ti.max(0.0, 1.0 - d2 / w2))
+                        key = _pack(z, z_near, z_span, id_offset + s)
+                        if key < zbuf[py, px]:  # a plain read skips the atomic for occluded pixels
+                            ti.atomic_min(zbuf[py, px], key)
 
 
 @ti.func
@@ -379,7 +415,9 @@ def _lit(normal, base):
     light = ti.Vector([_LIGHT[0], _LIGHT[1], _LIGHT[2]])
     halfway = ti.Vector([_HALFWAY[0], _HALFWAY[1], _HALFWAY[2]])
     diffuse = ti.max(0.0, normal.dot(light))
-    specular = ti.pow(ti.max(0.0, normal.dot(halfway)), _SHININESS)
+    specular = ti.max(0.0, normal.dot(halfway))
+    for _ in ti.static(range(_SHININESS_LOG2)):
+        specular *= specular
     return ti.math.clamp(base * (_AMBIENT + _DIFFUSE * diffuse) + _SPECULAR * specular, 0.0, 1.0)
 
 
@@ -441,10 +479,11 @@ def _polyline_segments(polylines: np.ndarray) -> np.ndarray:
 class Renderer:
     """Renders `Frame`s to (height, width, 3) uint8 RGB images at one resolution.
 
-    Holds the z-buffer (height, width) int64 and image (height, width, 3) uint8
-    ndarrays, so repeated frames allocate nothing on the device. Initialises
-    Taichi on the CPU through `tdem.runtime.init` if nothing else has yet (the
-    offline `tdem render` path); otherwise it uses the arch already chosen.
+    Holds the z-buffer, a (height, width) int64 Taichi ndarray, and the image, a
+    (height, width, 3) uint8 numpy array, so repeated frames allocate nothing
+    on the device. Initialises Taichi on the CPU through `tdem.runtime.init`
+    if nothing else has yet (the offline `tdem render` path); otherwise it
+    uses the arch already chosen.
     """
 
     def __init__(self, width: int = 1280, height: int = 720):
@@ -453,7 +492,9 @@ class Renderer:
         self.width = int(width)
         self.height = int(height)
         self._zbuf = ti.ndarray(dtype=ti.i64, shape=(self.height, self.width))
-        self._image = ti.ndarray(dtype=ti.u8, shape=(self.height, self.width, 3))
+        # The image is a numpy array passed to the shading kernel: on the CPU Taichi writes
+        # it in place, which saves the ~17 ms `to_numpy` copy of a 1280x720 ndarray.
+        self._image = np.empty((self.height, self.width, 3), dtype=np.uint8)
 
     @property
     def line_scale(self) -> float:
@@ -511,9 +552,10 @@ class Renderer:
         _splat_segments_kernel(seg, half_width, n, focal, cx, cy, ortho, z_near, z_span, self._zbuf)
         _shade_kernel(self._zbuf, centre, radius, colour, seg, half_width, seg_colour,
                       focal, cx, cy, ortho, self._image)
-        return self._image.to_numpy()
+        return self._image.copy()
 
-    def _outline_segments(self, frame: Frame, keep: callable) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _outline_segments(self, frame: Frame, keep: Callable[[np.ndarray], np.ndarray]
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ring and cap outlines as segments, half-widths [px] and colours, filtered by `keep(midpoints)`."""
         rings = _polyline_segments(ring_outlines(frame))
         caps = _polyline_segments(cap_outlines(frame))
@@ -555,10 +597,11 @@ class Renderer:
         """The contact force network; particles are not drawn.
 
         Each ball-ball contact is a capsule between the two centres whose pixel
-        half-width is 1.2 px x force / mean force (at 720 rows, clipped to
-        [0.6, 7] px, and never below 0.5 px) and whose colour follows the "force" map over
-        `force_range` [N] (default 0 to the largest force). Rings and caps are
-        drawn as thin grey outlines. Returns (height, width, 3) uint8.
+        half-width is 1.2 px x force / mean force (for 720 rows, clipped to
+        [0.6, 7] px; scaled with the image height but never below 0.5 px) and
+        whose colour follows the "force" map over `force_range` [N] (default 0
+        to the largest force). Rings and caps are drawn as thin grey outlines.
+        Returns (height, width, 3) uint8.
         """
         force = frame.contact_force
         lo, hi = force_range if force_range is not None else (0.0, float(np.max(force, initial=0.0)))
@@ -605,17 +648,22 @@ def annotate(image: np.ndarray, *, title: str | None = None,
         draw.text((round(0.015 * width), round(0.015 * height)), title, fill=ink, font=font)
     if bar is not None:
         vmin, vmax, label, name = bar
+        edge = round(0.015 * width)
+        gap = max(3, font_px // 3)
+        ticks = (f"{vmax:.3g}", f"{vmin:.3g}")
         bar_w = max(6, round(width / 80))
         bar_h = round(0.45 * height)
-        x0 = width - bar_w - round(0.08 * width)
+        # Right-aligned so the longest tick label ends `edge` pixels from the border.
+        x0 = width - edge - round(max(font.getlength(t) for t in ticks)) - gap - bar_w
         y0 = (height - bar_h) // 2
         ramp = (COLORMAPS[name][np.linspace(255, 0, bar_h).round().astype(int)] * 255).round().astype(np.uint8)
         canvas.paste(Image.fromarray(np.repeat(ramp[:, None, :], bar_w, axis=1)), (x0, y0))
         draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline=ink)
-        text_x = x0 + bar_w + max(3, font_px // 3)
-        draw.text((text_x, y0), f"{vmax:.3g}", fill=ink, font=font, anchor="lm")
-        draw.text((text_x, y0 + bar_h), f"{vmin:.3g}", fill=ink, font=font, anchor="lm")
-        draw.text((x0 + bar_w // 2, y0 - font_px), label, fill=ink, font=font, anchor="ms")
+        draw.text((x0 + bar_w + gap, y0), ticks[0], fill=ink, font=font, anchor="lm")
+        draw.text((x0 + bar_w + gap, y0 + bar_h), ticks[1], fill=ink, font=font, anchor="lm")
+        # The label is centred over the bar unless that would run off the right border.
+        label_right = min(x0 + bar_w / 2 + font.getlength(label) / 2, width - edge)
+        draw.text((label_right, y0 - font_px), label, fill=ink, font=font, anchor="rs")
     return np.asarray(canvas)
 
 

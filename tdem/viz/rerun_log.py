@@ -8,7 +8,8 @@ Follows the measured recipe in reference/rerun_and_rendering.md section 1:
 - "connect": stream to an already running viewer at `url` and also write the
   file. The port is probed first because `connect_grpc` with nothing
   listening eventually blocks the logging thread (pitfall P1); if nothing
-  answers, the logger warns and only writes the file.
+  answers, the logger warns and only writes the file. (A viewer that goes
+  away mid-run can still stall logging; "serve" is the safe live mode.)
 
 Each logger owns its own `rr.RecordingStream`, so several can coexist (tests)
 and the global Rerun state is left alone. `rerun` is imported only when a
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from tdem.viz.frame import Frame, cap_outlines, ring_outlines
+from tdem.viz.render import Camera, colormap
 
 MODES = ("save", "serve", "connect")
 COLOR_BY = ("displacement", "velocity", "stage")
@@ -142,8 +144,6 @@ class RerunLogger:
 
         eye = None
         if specimen_radius is not None and specimen_height is not None:
-            from tdem.viz.render import Camera
-
             # The same viewpoint as the PNG frames, so the two agree.
             camera = Camera.for_specimen(specimen_radius, specimen_height)
             eye = rrb.EyeControls3D(position=camera.eye, look_target=camera.look_at, eye_up=(0.0, 0.0, 1.0))
@@ -169,8 +169,6 @@ class RerunLogger:
 
     def _particle_colors(self, frame: Frame) -> np.ndarray:
         """(N, 3) uint8 colours by the configured quantity."""
-        from tdem.viz.render import colormap
-
         if self.color_by == "stage":
             colour = self._stage_colors.setdefault(
                 frame.stage, _STAGE_PALETTE[len(self._stage_colors) % len(_STAGE_PALETTE)])
@@ -180,8 +178,6 @@ class RerunLogger:
 
     def log(self, frame: Frame) -> None:
         """Log one frame at its step and simulated time."""
-        from tdem.viz.render import colormap
-
         rr, rec = self._rr, self._rec
         if not self._has_eye:
             rec.send_blueprint(self._blueprint(frame.specimen_radius, max(frame.specimen_height, 1e-9)))
@@ -208,7 +204,7 @@ class RerunLogger:
                                                     radii=line_radius, colors=_RING_COLOR))
         rec.log("/world/caps", rr.LineStrips3D(cap_outlines(frame).astype(np.float32),
                                                radii=1.5 * line_radius, colors=_CAP_COLOR))
-        self._log_forces(frame, colormap)
+        self._log_forces(frame)
         if frame.rose_bin_deg.shape[0]:
             rec.log("/rose/force/bar", rr.BarChart(frame.rose_mean_force, abscissa=frame.rose_bin_deg,
                                                    color=[200, 90, 30]))
@@ -225,7 +221,7 @@ class RerunLogger:
                 self._series_logged.add(name)
             rec.log(entity, rr.Scalars(value))
 
-    def _log_forces(self, frame: Frame, colormap) -> None:
+    def _log_forces(self, frame: Frame) -> None:
         """Contact segments with radius 0.2 x median particle radius x force / mean force [m]."""
         rr = self._rr
         force = frame.contact_force

@@ -1,0 +1,131 @@
+"""Boundaries of the simple shear test: clump rings and the top-cap servo.
+
+Rings (paper section 2): rigid clumps of pebbles, one per 1.16 mm of height,
+free to translate in x-y, fixed in z and rotation, with no ring-ring contact.
+A ring moves only because the balls push its pebbles: the pebble forces are
+gathered (deterministically, through the reverse contact list) into the ring
+resultant, which drives the ring's x-y motion with the same local damping as
+the balls; the pebbles then follow the ring rigidly.
+
+Servo (pfc_formulas.md section 7): the top cap moves with
+v = G (sigma_target - sigma), G = alpha A / (K N dt), K the summed normal
+stiffness of its contacts and N the steps between updates (the cap keeps the
+velocity that long, so the gain is divided by N to keep alpha's meaning).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from .integrate import BLOCK, damped
+from .neighbors import F1, I1, I2, V1, V2
+
+vec3 = ti.math.vec3
+
+
+@dataclass(frozen=True)
+class RingGeometry:
+    """Static description of the ring stack.
+
+    inner_radius [m]: radius of the specimen face of every ring.
+    height [m]; z_center: (R,) f64 mid-height of each ring [m];
+    mass: (R,) f64 [kg]; pebble_radius [m]; pebble_offset: (Q, 3) f64 pebble
+    centres relative to their ring centre; pebble_ring: (Q,) i32.
+    """
+
+    inner_radius: float
+    height: float
+    z_center: np.ndarray
+    mass: np.ndarray
+    pebble_radius: float
+    pebble_offset: np.ndarray
+    pebble_ring: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.z_center)
+
+
+def ring_stack(inner_radius: float, cover_height: float, *, height: float, thickness: float, density: float,
+               pebble_radius: float, pebble_spacing: float) -> RingGeometry:
+    """Rings of `height` stacked from z = 0 until `cover_height` is covered.
+
+    One row of pebbles per ring at mid-height, centred at inner_radius +
+    pebble_radius so that their inner surface is the specimen face; a pebble
+    radius of half the ring height makes adjacent rows touch, and a spacing of
+    one pebble radius (default) makes neighbours overlap by half, so no ball
+    smaller than a pebble can slip between pebbles or rings.
+    """
+    count = int(math.ceil(cover_height / height - 1e-9))
+    z_center = (np.arange(count) + 0.5) * height
+    r_p = pebble_radius or 0.5 * height
+    spacing = pebble_spacing or r_p
+    circle = inner_radius + r_p
+    per_ring = int(math.ceil(2.0 * math.pi * circle / spacing))
+    angle = 2.0 * math.pi * np.arange(per_ring) / per_ring
+    ring_offset = np.stack([circle * np.cos(angle), circle * np.sin(angle), np.zeros(per_ring)], axis=1)
+    r_mid = inner_radius + 0.5 * thickness
+    mass = np.full(count, density * 2.0 * math.pi * r_mid * thickness * height)
+    return RingGeometry(
+        inner_radius=inner_radius, height=height, z_center=z_center, mass=mass, pebble_radius=r_p,
+        pebble_offset=np.tile(ring_offset, (count, 1)),
+        pebble_ring=np.repeat(np.arange(count, dtype=np.int32), per_ring),
+    )
+
+
+@ti.kernel
+def advance_rings(position: V1, velocity: V1, partner_force: V2, reverse_count: I1, reverse_slot: I2,
+                  ball_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32, pebble_offset: V1,
+                  ring_position: V1, ring_velocity: V1, ring_mass: F1, ring_force: V1, rings_free: ti.i32,
+                  alpha: ti.f64, dt: ti.f64, reference_position: V1, motion: F1):
+    """Gather pebble loads into ring resultants, move free rings in x-y, carry the pebbles along."""
+    slots = partner_force.shape[1]
+    for r in range(ring_count):
+        force = vec3(0.0)
+        for p in range(r * pebbles_per_ring, (r + 1) * pebbles_per_ring):
+            q = ball_count + p
+            for m in range(reverse_count[q]):
+                s = reverse_slot[q, m]
+                force += partner_force[s // slots, s % slots]
+        ring_force[r] = force
+        v = vec3(0.0)
+        if rings_free == 1:
+            planar = vec3(force[0], force[1], 0.0)
+            v = ring_velocity[r] + damped(planar, ring_velocity[r], alpha) / ring_mass[r] * dt
+            v[2] = 0.0
+        ring_velocity[r] = v
+        ring_position[r] += v * dt
+    pebble_count = ring_count * pebbles_per_ring
+    for block in range((pebble_count + BLOCK - 1) // BLOCK):
+        max_displacement = 0.0
+        for p in range(block * BLOCK, ti.min(pebble_count, (block + 1) * BLOCK)):
+            q = ball_count + p
+            r = p // pebbles_per_ring
+            x = ring_position[r] + pebble_offset[p]
+            position[q] = x
+            velocity[q] = ring_velocity[r]
+            max_displacement = ti.max(max_displacement, (x - reference_position[q]).norm_sqr())
+        ti.atomic_max(motion[0], ti.sqrt(max_displacement))
+
+
+@ti.kernel
+def facet_contact_stiffness(facet_active: I2, radius: F1, ball_count: ti.i32, facet: ti.i32, emod: ti.f64) -> ti.f64:
+    """Summed normal stiffness of the active contacts on one facet, pi E r each [N/m]."""
+    total = 0.0
+    ti.loop_config(serialize=True)
+    for i in range(ball_count):
+        if facet_active[i, facet] == 1:
+            total += math.pi * emod * radius[i]
+    return total
+
+
+def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,
+                   interval_steps: int, dt: float, max_velocity: float) -> float:
+    """Top-cap z velocity [m/s] (negative moves down, loading the specimen)."""
+    if stiffness <= 0.0:
+        return -max_velocity if target_stress > stress else max_velocity
+    g = gain * area / (stiffness * interval_steps * dt)
+    v = -g * (target_stress - stress)
+    return float(max(-max_velocity, min(max_velocity, v)))

@@ -1,0 +1,154 @@
+"""From solver state to plain numpy: the one place sinks' data is read off the device.
+
+`read_snapshot` copies what a record needs off the device (positions,
+contacts with normals, points and forces); `measure_specimen` is a pure
+function of that snapshot (and the previous one, for strain increments)
+returning the quantities of the output contract.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import analysis, measure
+from .simulation import Simulation
+
+
+@dataclass
+class Snapshot:
+    """Host copy of one moment of a run.
+
+    position, velocity, spin: (N, 3) balls; radius: (N,) [m].
+    contact_i, contact_j: (C,) ball-ball pairs; contact_force: (C, 3) on ball j [N];
+    contact_normal: (C, 3) unit i -> j; contact_point: (C, 3) [m].
+    wall_ball: (W,) ball of each ball-pebble/ball-facet contact; wall_force: (W, 3) on the ball [N];
+    wall_point: (W, 3) [m]; wall_kind: (W,) 0 pebble, 1 facet (index in wall_index).
+    facet_point: (F, 3) [m]; facet_load: (F, 3) force of the balls on each facet [N].
+    ring_position: (R, 3) [m].
+    """
+
+    step: int
+    time: float
+    position: np.ndarray
+    velocity: np.ndarray
+    spin: np.ndarray
+    radius: np.ndarray
+    contact_i: np.ndarray
+    contact_j: np.ndarray
+    contact_force: np.ndarray
+    contact_normal: np.ndarray
+    contact_point: np.ndarray
+    wall_ball: np.ndarray
+    wall_force: np.ndarray
+    wall_point: np.ndarray
+    wall_kind: np.ndarray
+    wall_index: np.ndarray
+    facet_point: np.ndarray
+    facet_load: np.ndarray
+    ring_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+
+def read_snapshot(sim: Simulation) -> Snapshot:
+    """Copy the state a record needs to the host (active contacts only)."""
+    m, s = sim.model, sim.state
+    b = m.ball_count
+    position_all = s.position.to_numpy()[: m.particle_count]
+    position = position_all[:b]
+    radius = m.radius
+    slots = s.slots
+    active = slots.active.to_numpy()[:b] == 1
+    rows, cols = np.nonzero(active)
+    partner = slots.partner.to_numpy()[:b][rows, cols]
+    force = slots.force.to_numpy()[:b][rows, cols]
+    branch = position_all[partner] - position[rows]
+    distance = np.linalg.norm(branch, axis=1)
+    normal = branch / np.where(distance > 0, distance, 1.0)[:, None]
+    overlap = radius[rows] + radius[partner] - distance
+    point = position[rows] + (radius[rows] - 0.5 * overlap)[:, None] * normal
+    is_ball = partner < b
+
+    facet_active = s.facet_active.to_numpy()[:b] == 1
+    f_rows, f_cols = np.nonzero(facet_active)
+    facet_force = s.facet_force.to_numpy()[:b][f_rows, f_cols]
+    facet_point = s.facet_point.to_numpy()[: m.facet_count]
+    facet_normal = m.facet_normal[f_cols]
+    gap = np.einsum("ij,ij->i", position[f_rows] - facet_point[f_cols], facet_normal)
+    f_point = position[f_rows] - (0.5 * (radius[f_rows] + gap))[:, None] * facet_normal
+
+    ring_count = m.rings.count if m.rings is not None else 0
+    return Snapshot(
+        step=s.step, time=sim.time,
+        position=position, velocity=s.velocity.to_numpy()[:b], spin=s.spin.to_numpy()[:b], radius=radius[:b],
+        contact_i=rows[is_ball], contact_j=partner[is_ball], contact_force=force[is_ball],
+        contact_normal=normal[is_ball], contact_point=point[is_ball],
+        # A pebble is piece 2 of its contact: the ball receives -F.
+        wall_ball=np.concatenate([rows[~is_ball], f_rows]),
+        wall_force=np.vstack([-force[~is_ball], facet_force]),
+        wall_point=np.vstack([point[~is_ball], f_point]),
+        wall_kind=np.concatenate([np.zeros((~is_ball).sum(), np.int8), np.ones(len(f_rows), np.int8)]),
+        wall_index=np.concatenate([partner[~is_ball], f_cols]),
+        facet_point=facet_point, facet_load=sim.facet_loads(),
+        ring_position=s.ring_position.to_numpy()[:ring_count],
+    )
+
+
+@dataclass(frozen=True)
+class SpecimenMeasurement:
+    """One row of /series for a specimen run (see design.md output contract)."""
+
+    values: dict[str, float]
+    measure_stress: np.ndarray  # (5, 3, 3) compression positive [Pa]
+
+
+def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, specimen_radius: float,
+                     cap_bottom: int, cap_top: int, bottom_start: np.ndarray, height_reference: float | None,
+                     direction_rad: float, signed: bool) -> SpecimenMeasurement:
+    """Cap stresses, strains and measurement-sphere quantities of one snapshot.
+
+    bottom_start: (3,) bottom-cap point when shear began (zero before shear);
+    height_reference: H0 at the end of consolidation, or None before it;
+    signed: shear strain/stress projected on the shear direction (monotonic,
+    cyclic) rather than their magnitude (bidirectional paths).
+    """
+    bottom = snap.facet_point[cap_bottom]
+    top = snap.facet_point[cap_top]
+    height = float(top[2] - bottom[2])
+    displacement = (bottom - bottom_start)[:2]
+    tau = -snap.facet_load[cap_bottom][:2] / area  # the soil resists the cap's drag
+    vertical = float(snap.facet_load[cap_top][2] / area)
+    direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
+    if signed:
+        gamma, shear = float(displacement @ direction / height), float(tau @ direction)
+    else:
+        gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
+
+    sphere_radius = measure.measurement_sphere_radius(height)
+    centres = measure.five_sphere_centers(specimen_radius, height, z_bottom=float(bottom[2]))
+    centres[:, :2] += 0.5 * (bottom[:2])  # spheres follow the specimen's mid-height shift
+    if previous is not None and previous.time < snap.time and len(previous.position) == len(snap.position):
+        rate_velocity = (snap.position - previous.position) / (snap.time - previous.time)
+    else:
+        rate_velocity = snap.velocity
+    results = [measure.measure_sphere(c, sphere_radius, snap.position, snap.radius, rate_velocity,
+                                      snap.contact_i, snap.contact_j, snap.contact_force, snap.contact_point,
+                                      snap.wall_ball, snap.wall_force, snap.wall_point) for c in centres]
+    stress = np.array([r.stress for r in results])
+    strain_rate = np.mean([r.strain_rate for r in results], axis=0)
+    mean_stress = stress.mean(axis=0)
+    values = {
+        "time": snap.time, "step": snap.step,
+        "shear_strain": gamma, "shear_strain_x": float(displacement[0] / height),
+        "shear_strain_y": float(displacement[1] / height),
+        "vertical_stress": vertical, "shear_stress": shear,
+        "shear_stress_x": float(tau[0]), "shear_stress_y": float(tau[1]),
+        "stress_ratio": shear / vertical if vertical > 0 else float("nan"),
+        "volumetric_strain": -(height - height_reference) / height_reference if height_reference else float("nan"),
+        "height": height,
+        "porosity": float(np.mean([r.porosity for r in results])),
+        "coordination_number": float(np.mean([r.coordination_number for r in results])),
+        "psi_deg": float(analysis.psi_deg(mean_stress, direction_rad)),
+        "xi_deg": float(analysis.xi_deg(strain_rate, direction_rad)) if np.any(strain_rate) else float("nan"),
+    }
+    return SpecimenMeasurement(values=values, measure_stress=stress)

@@ -1,0 +1,185 @@
+"""Sinks: consume records (HDF5 series and snapshots, trajectory, progress).
+
+Sinks see plain numpy (tdem.observe); none reaches into solver fields.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from . import observe
+from .specimen import CAP_BOTTOM, CAP_TOP
+
+
+class Recorder:
+    """Reads one snapshot per record and measures it once for every sink."""
+
+    def __init__(self):
+        self.step = -1
+        self.snapshot: observe.Snapshot | None = None
+        self.previous: observe.Snapshot | None = None
+        self.measurement: observe.SpecimenMeasurement | None = None
+
+    def update(self, run) -> None:
+        if run.sim.state.step == self.step:
+            return
+        self.previous = self.snapshot
+        self.snapshot = observe.read_snapshot(run.sim)
+        self.step = run.sim.state.step
+        self.measurement = None
+        if run.specimen is not None:
+            self.measurement = observe.measure_specimen(
+                self.snapshot, self.previous, area=run.specimen.area, specimen_radius=run.specimen.radius,
+                cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP,
+                bottom_start=run.shear_start, height_reference=run.height_reference,
+                direction_rad=run.shear_direction, signed=run.shear_signed)
+
+
+class SeriesSink:
+    """Appends /series rows and writes /snapshots/<step> every `snapshot_every` steps and at stage ends."""
+
+    def __init__(self, writer, recorder: Recorder, snapshot_every: int):
+        self.writer = writer
+        self.recorder = recorder
+        self.snapshot_every = snapshot_every
+        self._last_snapshot = -1
+
+    def record(self, run, stage_index: int) -> None:
+        self.recorder.update(run)
+        m = self.recorder.measurement
+        row = dict(m.values)
+        row["stage"] = stage_index
+        row["measure_stress"] = m.measure_stress
+        self.writer.append_series(row)
+        step = run.sim.state.step
+        if self.snapshot_every and step % self.snapshot_every == 0:
+            self._snapshot(run, stage_index)
+
+    def stage_end(self, run, stage_index: int) -> None:
+        self.recorder.update(run)
+        self._snapshot(run, stage_index)
+
+    def _snapshot(self, run, stage_index: int) -> None:
+        step = run.sim.state.step
+        if step == self._last_snapshot:
+            return
+        self._last_snapshot = step
+        snap = self.recorder.snapshot
+        start = getattr(run, "stage_start_position", None)
+        displacement = snap.position - start if start is not None and len(start) == len(snap.position) \
+            else np.zeros_like(snap.position)
+        top = snap.facet_point[CAP_TOP]
+        self.writer.write_snapshot(step, {
+            "position": snap.position, "radius": snap.radius, "velocity": snap.velocity,
+            "angular_velocity": snap.spin, "displacement": displacement,
+            "ring_position": snap.ring_position,
+            "contact_pairs": np.stack([snap.contact_i, snap.contact_j], axis=1).astype(np.int64),
+            "contact_force": snap.contact_force, "contact_normal": snap.contact_normal,
+            "contact_point": snap.contact_point,
+        }, {
+            "time": snap.time, "stage": run.stage_names[stage_index],
+            "ring_inner_radius": run.specimen.rings.inner_radius, "ring_height": run.specimen.rings.height,
+            "cap_top_z": float(top[2]), "cap_bottom_position": snap.facet_point[CAP_BOTTOM],
+            "specimen_radius": run.specimen.radius,
+        })
+
+    def close(self) -> None:
+        pass
+
+
+class TrajectorySink:
+    """Records the listed balls' positions, velocities and spins to /trajectory."""
+
+    def __init__(self, writer):
+        self.writer = writer
+
+    def record(self, run, stage_index: int) -> None:
+        s, b = run.sim.state, run.sim.model.ball_count
+        self.writer.append_trajectory(run.sim.time, s.position.to_numpy()[:b], s.velocity.to_numpy()[:b],
+                                      s.spin.to_numpy()[:b])
+
+    def close(self) -> None:
+        pass
+
+
+class ProgressSink:
+    """One status line per record on stderr: stage, step, stage-specific progress, speed."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self._t0 = time.perf_counter()
+        self._step0 = 0
+
+    def record(self, run, stage_index: int) -> None:
+        stage = run.stages[stage_index]
+        now = time.perf_counter()
+        step = run.sim.state.step
+        rate = (step - self._step0) / (now - self._t0) if now > self._t0 else 0.0
+        self._t0, self._step0 = now, step
+        taken = stage.taken(run)
+        line = (f"[{stage_index + 1}/{len(run.stages)} {stage.name}] step {taken}/{stage.budget} "
+                f"{stage.progress(run)}  ({rate:.0f} steps/s)")
+        self.stream.write(("\r" + line.ljust(110)) if self.tty else line + "\n")
+        self.stream.flush()
+
+    def stage_end(self, run, stage_index: int) -> None:
+        if self.tty:
+            self.stream.write("\n")
+
+    def close(self) -> None:
+        pass
+
+
+SERIES_SCALARS = ("stress_ratio", "vertical_stress", "volumetric_strain", "shear_strain", "psi_deg", "xi_deg")
+
+
+def frame_from_record(run, recorder: Recorder):
+    """A viz Frame from the recorder's snapshot and measurement (plain numpy)."""
+    from . import analysis
+    from .viz.frame import Frame
+
+    snap = recorder.snapshot
+    start = run.stage_start_position
+    displacement = snap.position - start if start is not None and len(start) == len(snap.position) \
+        else np.zeros_like(snap.position)
+    normal_force = np.abs(np.einsum("ij,ij->i", snap.contact_force, snap.contact_normal))
+    rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=run.shear_direction)
+    values = recorder.measurement.values if recorder.measurement else {}
+    spec = run.specimen
+    return Frame(
+        step=snap.step, time=snap.time, stage=run.stage_names[run.stage_index],
+        position=snap.position, radius=snap.radius, displacement=displacement, velocity=snap.velocity,
+        contact_segments=np.stack([snap.position[snap.contact_i], snap.position[snap.contact_j]], axis=1),
+        contact_force=normal_force, ring_position=snap.ring_position,
+        ring_inner_radius=spec.rings.inner_radius, ring_height=spec.rings.height,
+        cap_top_z=float(snap.facet_point[CAP_TOP][2]), cap_bottom_position=snap.facet_point[CAP_BOTTOM],
+        specimen_radius=spec.radius,
+        scalars={k: float(values[k]) for k in SERIES_SCALARS if k in values and np.isfinite(values[k])},
+        rose_bin_deg=rose.bin_deg, rose_mean_force=rose.mean_force, rose_density=rose.density,
+    )
+
+
+class VizSink:
+    """Feeds a rerun logger (``log``) or a PNG FrameWriter (``write``) every `every` steps."""
+
+    def __init__(self, target, recorder: Recorder, every: int):
+        self.target = target
+        self.recorder = recorder
+        self.every = every
+        self._last = None
+
+    def record(self, run, stage_index: int) -> None:
+        step = run.sim.state.step
+        if self._last is not None and step - self._last < self.every:
+            return
+        self._last = step
+        self.recorder.update(run)
+        frame = frame_from_record(run, self.recorder)
+        (self.target.log if hasattr(self.target, "log") else self.target.write)(frame)
+
+    def close(self) -> None:
+        self.target.close()

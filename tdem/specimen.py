@@ -1,0 +1,87 @@
+"""Build the VDDCSS specimen: sand radii from the grading, ring stack, caps.
+
+The mould is the ring stack (inner radius = specimen radius) between two
+caps, cap_bottom at z = 0 and cap_top at the mould height, facing inwards.
+Balls are put on a jittered lattice at a reduced radius (tdem.generate); the
+generate stage expands them to the target porosity.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import generate, grading
+from .boundaries import RingGeometry, ring_stack
+from .config import Config
+from .model import build_model, default_skin
+from .simulation import Simulation
+from .state import Control, State
+
+CAP_BOTTOM, CAP_TOP = 0, 1
+CAP_NAMES = ("cap_bottom", "cap_top")
+
+
+@dataclass(frozen=True)
+class Specimen:
+    """Geometry the stages and measurements need.
+
+    radius [m]: specimen radius (ring inner face); area [m^2] = pi radius^2;
+    mould_height [m]; target_radius: (N,) f64 final ball radii [m];
+    initial_scale: radius factor the balls start at; rings: the ring stack.
+    """
+
+    radius: float
+    area: float
+    mould_height: float
+    target_radius: np.ndarray
+    initial_scale: float
+    rings: RingGeometry
+
+
+def ball_radii(config: Config, rng: np.random.Generator) -> np.ndarray:
+    """Radii [m] sampled from the grading; the count fills the mould at the target porosity."""
+    spec = config.specimen
+    g = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
+    mould = generate.Cylinder(0.5 * spec.diameter, 0.0, spec.mould_height)
+    count = spec.particle_count or int(round(grading.count_for_volume(g, (1.0 - spec.porosity) * mould.volume)))
+    return grading.sample_radii(g, count, rng)
+
+
+def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
+    """Simulation of the specimen at its initial (reduced-radius) placement."""
+    spec, ring_cfg = config.specimen, config.ring
+    rng = np.random.default_rng(config.simulation.seed)
+    radius = 0.5 * spec.diameter
+    target_radius = ball_radii(config, rng)
+    rings = ring_stack(radius, spec.ring_cover * spec.mould_height, height=ring_cfg.height, thickness=ring_cfg.thickness,
+                       density=ring_cfg.density, pebble_radius=ring_cfg.pebble_radius,
+                       pebble_spacing=ring_cfg.pebble_spacing)
+    # Keep the balls a pebble-free margin away from the ring face and caps.
+    margin = 0.02 * float(target_radius.min())
+    mould = generate.Cylinder(radius - margin, margin, spec.mould_height - margin)
+    scale = generate.initial_scale(target_radius, mould)
+    position = generate.place_on_lattice(target_radius, mould, scale, rng)
+
+    facet_normal = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    names = CAP_NAMES + tuple(f.name for f in config.facets)
+    normals = np.vstack([facet_normal, np.array([f.normal for f in config.facets]).reshape(-1, 3)])
+    model = build_model(config, target_radius * scale, np.full(len(target_radius), spec.density), rings=rings,
+                        facet_names=names, facet_normal=normals)
+    # Skin from the final radii: the reduced start radii would make it needlessly small.
+    model.skin = config.neighbors.skin or default_skin(target_radius)
+    pebbles = np.zeros((len(rings.pebble_ring), 3))
+    pebbles[:] = rings.pebble_offset
+    pebbles[:, 2] += rings.z_center[rings.pebble_ring]
+    all_position = np.vstack([position, pebbles])
+    zeros = np.zeros_like(all_position)
+    points = np.vstack([[[0.0, 0.0, 0.0], [0.0, 0.0, spec.mould_height]],
+                        np.array([f.point for f in config.facets]).reshape(-1, 3)])
+    state = State(model, all_position, zeros, zeros, points)
+    velocities = np.vstack([np.zeros((2, 3)), np.array([f.velocity for f in config.facets]).reshape(-1, 3)])
+    control = Control(velocities, gravity=(0.0, 0.0, 0.0), rings_free=False)
+    sim = Simulation(model, state, control)
+    return sim, Specimen(radius=radius, area=math.pi * radius**2, mould_height=spec.mould_height,
+                         target_radius=target_radius, initial_scale=scale, rings=rings)
