@@ -50,11 +50,14 @@ class Simulation:
             raise FloatingPointError("particle positions or velocities are not finite")
         if s.needs_rebuild or displacement > 0.5 * m.skin:
             self.rebuild()
-            displacement = 0.0
-        margin = 0.5 * m.skin - displacement
-        per_step = 2.0 * speed * m.dt
-        steps = MAX_CHECK_INTERVAL if per_step <= 0.0 else int(0.25 * margin / per_step)
-        s.steps_to_check = max(1, min(MAX_CHECK_INTERVAL, steps))
+            # The speed record is empty until a step has run: check again after
+            # one step rather than trusting it (it would read as "nothing moves").
+            s.steps_to_check = 1
+        else:
+            margin = 0.5 * m.skin - displacement
+            per_step = 2.0 * speed * m.dt
+            steps = MAX_CHECK_INTERVAL if per_step <= 0.0 else int(0.25 * margin / per_step)
+            s.steps_to_check = max(1, min(MAX_CHECK_INTERVAL, steps))
         s.motion.fill(0.0)
 
     def step(self, count: int = 1) -> None:
