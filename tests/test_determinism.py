@@ -1,0 +1,131 @@
+"""Bitwise repeatability: same config -> same bytes; export/restore mid-run; the CLI twice.
+
+The scene has every code path that could reorder floating-point sums: 300
+polydisperse balls with random velocities falling into a pile inside a box of
+6 facets (gravity 300 m/s^2 so that the pile forms within the 2000 steps),
+friction, rolling resistance, dashpots, local damping, ~100 neighbour
+rebuilds; at the export (step 1000) ~125 ball-ball and ~45 ball-facet
+contacts are active. Equality is exact (np.array_equal), not approximate:
+the engine gathers forces in a fixed order (design.md principle 4).
+"""
+
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+import scenes
+
+HALF = 1000  # steps before the export and after it
+
+
+def box_scene_toml(n=300, seed=21, steps=2 * HALF, record_every=HALF):
+    rng = np.random.default_rng(seed)
+    side = 10.0e-3
+    position, radius = scenes.random_cloud(n, 0.4e-3, 0.8e-3, side, rng)
+    velocity = rng.normal(0.0, 0.1, position.shape)
+    balls = [scenes.ball(x, r, v) for x, r, v in zip(position, radius, velocity)]
+    facets = [scenes.facet(f"wall{k}", point, normal) for k, (point, normal) in enumerate([
+        ((0, 0, 0), (0, 0, 1)), ((0, 0, side), (0, 0, -1)), ((0, 0, 0), (1, 0, 0)),
+        ((side, 0, 0), (-1, 0, 0)), ((0, 0, 0), (0, 1, 0)), ((0, side, 0), (0, -1, 0))])]
+    fam = scenes.family(emod=1.0e6, fric=0.5, rr_fric=0.2, dp_nratio=0.2, dp_sratio=0.2, dp_mode=0)
+    return scenes.scene_toml(balls, facets, dt=5.0e-6, gravity=(0.0, 0.0, -300.0), damping=0.3,
+                             ball_ball=fam, ball_facet=scenes.family(emod=2.0e6, fric=0.3, rr_fric=0.1,
+                                                                    dp_nratio=0.2, dp_sratio=0.2),
+                             steps=steps, record_every=record_every)
+
+
+def assert_same_arrays(a, b):
+    assert a.keys() == b.keys()
+    for name in a:
+        assert a[name].dtype == b[name].dtype and a[name].shape == b[name].shape, name
+        assert np.array_equal(a[name], b[name]), f"{name} differs"
+
+
+@pytest.fixture(scope="module")
+def reference_run():
+    """The uninterrupted run: state arrays at HALF and at 2 HALF steps."""
+    text = box_scene_toml()
+    _, sim = scenes.build(text)
+    sim.step(HALF)
+    middle = sim.state.to_arrays()
+    loads_middle = sim.facet_loads()
+    sim.step(HALF)
+    return dict(text=text, middle=middle, loads_middle=loads_middle, end=sim.state.to_arrays(),
+                rebuilds=sim.search.rebuild_count, contacts=int(middle["slots_active"].sum()),
+                facet_contacts=int(middle["facet_active"].sum()))
+
+
+def test_same_config_gives_identical_state(reference_run):
+    assert reference_run["contacts"] > 100 and reference_run["facet_contacts"] > 10
+    assert reference_run["rebuilds"] >= 3
+    _, sim = scenes.build(reference_run["text"])
+    sim.step(HALF)
+    assert_same_arrays(sim.state.to_arrays(), reference_run["middle"])
+    assert np.array_equal(sim.facet_loads(), reference_run["loads_middle"])
+
+
+def valid_slots(arrays):
+    """Slot tables with the entries past each row's count (not part of the state) zeroed."""
+    out = dict(arrays)
+    keep = arrays["slots_count"][:, None] > np.arange(arrays["slots_partner"].shape[1])
+    for name in ("slots_partner", "slots_shear", "slots_roll", "slots_active"):
+        mask = keep if arrays[name].ndim == 2 else keep[..., None]
+        out[name] = np.where(mask, arrays[name], 0).astype(arrays[name].dtype)
+    return out
+
+
+def test_restore_mid_run_continues_bit_for_bit(reference_run):
+    _, sim = scenes.build(reference_run["text"])
+    sim.restore(reference_run["middle"])
+    assert sim.time == pytest.approx(HALF * 5.0e-6, rel=1e-15)
+    sim.step(HALF)
+    # Every dynamic quantity identical; the slot tables compared where they hold pairs
+    # (entries past a row's count are scratch left over from earlier rebuilds).
+    assert_same_arrays(valid_slots(sim.state.to_arrays()), valid_slots(reference_run["end"]))
+
+
+def test_restore_mid_run_exports_identical_arrays(reference_run):
+    """Stricter: the exported arrays, scratch slots included, are identical too, so that two
+    checkpoints of the same state are the same bytes."""
+    _, sim = scenes.build(reference_run["text"])
+    sim.restore(reference_run["middle"])
+    sim.step(HALF)
+    assert_same_arrays(sim.state.to_arrays(), reference_run["end"])
+
+
+def test_cli_runs_are_identical(tmp_path):
+    text = box_scene_toml(n=40, seed=5, steps=300, record_every=50)
+    cfg = tmp_path / "case.toml"
+    cfg.write_text(text)
+    outs = [tmp_path / "a", tmp_path / "b"]
+    procs = [subprocess.Popen([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for out in outs]
+    for proc in procs:
+        _, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr
+    files = [h5py.File(out / "results.h5", "r") for out in outs]
+    try:
+        a, b = (f["trajectory"] for f in files)
+        assert set(a) == {"time", "position", "velocity", "angular_velocity"} == set(b)
+        for name in a:
+            assert a[name].shape == b[name].shape and a[name].dtype == b[name].dtype
+            assert a[name][()].tobytes() == b[name][()].tobytes(), name
+        # 300 steps recorded every 50, plus the initial state at step 0.
+        assert a["time"].shape == (7,) and a["position"].shape == (7, 40, 3)
+        np.testing.assert_allclose(a["time"][()], np.arange(7) * 50 * 5.0e-6, rtol=1e-12)
+        initial = np.array([bl["position"] for bl in _balls(text)])
+        assert np.array_equal(a["position"][0], initial)
+        assert not np.array_equal(a["position"][-1], initial)
+        attrs = files[0].attrs
+        assert attrs["arch"] == "cpu" and attrs["tdem_version"] and "[[balls]]" in attrs["config"]
+    finally:
+        for f in files:
+            f.close()
+
+
+def _balls(text):
+    from tdem import config
+    return [dict(position=b.position) for b in config.load_text(text).balls]
