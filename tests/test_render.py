@@ -1,0 +1,237 @@
+"""Software renderer, PNG frame sink and offline rendering of results.h5."""
+
+import math
+
+import h5py
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from tdem.viz.frames import FrameWriter, assemble_animation, frame_from_snapshot, render_run, rose_diagram
+from tdem.viz.render import COLORMAPS, Camera, Renderer, colormap, cutaway_mask, save_png
+from viz_helpers import SPECIMEN_HEIGHT, SPECIMEN_RADIUS, example_frame, sphere_frame
+
+WHITE = (255, 255, 255)
+RED = (255, 0, 0)
+BLUE = (0, 0, 255)
+
+
+@pytest.fixture(scope="module")
+def small():
+    """One 320x180 renderer shared by the tests (allocating one is cheap, compiling kernels is not)."""
+    return Renderer(320, 180)
+
+
+def pixel_of(camera: Camera, point) -> tuple[int, int]:
+    """(row, column) of the pixel a world point projects into, computed here from first principles."""
+    eye, target = np.asarray(camera.eye, float), np.asarray(camera.look_at, float)
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, camera.up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    d = np.asarray(point, float) - eye
+    x, y, z = d @ right, d @ up, d @ forward
+    tan_half = math.tan(math.radians(camera.fov_deg) / 2)
+    if camera.orthographic:
+        scale = 0.5 * camera.height / (np.linalg.norm(target - eye) * tan_half)
+    else:
+        scale = 0.5 * camera.height / tan_half / z
+    return int(math.floor(0.5 * camera.height - scale * y)), int(math.floor(0.5 * camera.width + scale * x))
+
+
+def is_white(rgb) -> bool:
+    return tuple(int(v) for v in rgb) == WHITE
+
+
+@pytest.mark.parametrize("orthographic", [False, True])
+def test_single_sphere_colours_its_projected_centre_and_leaves_corners_white(small, orthographic):
+    camera = Camera(eye=(0.25, -0.18, 0.12), look_at=(0.0, 0.0, 0.01), fov_deg=30.0,
+                    orthographic=orthographic, width=320, height=180)
+    centre, radius = (0.012, 0.006, 0.015), 0.004
+    image = small.render(camera, sphere_center=[centre], sphere_radius=[radius], sphere_color=[RED])
+    assert image.shape == (180, 320, 3) and image.dtype == np.uint8
+    row, col = pixel_of(camera, centre)
+    r, g, b = (int(v) for v in image[row, col])
+    assert r > 150 and g < 60 and b < 60, image[row, col]
+    for corner in (image[0, 0], image[0, -1], image[-1, 0], image[-1, -1]):
+        assert is_white(corner)
+    if orthographic:
+        # A parallel projection maps the sphere to a disc of radius r x scale pixels.
+        scale = 0.5 * camera.height / (np.linalg.norm(np.subtract(camera.look_at, camera.eye))
+                                       * math.tan(math.radians(camera.fov_deg) / 2))
+        covered = np.count_nonzero(np.any(image != 255, axis=2))
+        assert covered == pytest.approx(math.pi * (radius * scale) ** 2, rel=0.1)
+
+
+def test_nearer_of_two_spheres_on_the_view_axis_wins_regardless_of_order(small):
+    camera = Camera(eye=(0.3, 0.0, 0.0), look_at=(0.0, 0.0, 0.0), width=320, height=180)
+    near = (0.1, 0.0, 0.0)  # 0.2 m from the eye, radius 0.002: 0.01 rad
+    far = (0.0, 0.0, 0.0)  # 0.3 m from the eye, radius 0.006: 0.02 rad, so it shows around `near`
+    rim_point = (0.0, 0.8 * 0.006, 0.0)  # inside `far`'s disc (0.016 rad), outside `near`'s (0.01 rad)
+    for order in ((near, far), (far, near)):
+        colours = [RED if c == near else BLUE for c in order]
+        radii = [0.002 if c == near else 0.006 for c in order]
+        image = small.render(camera, sphere_center=order, sphere_radius=radii, sphere_color=colours)
+        r, g, b = (int(v) for v in image[camera.height // 2, camera.width // 2])
+        assert r > 150 and b < 60, image[camera.height // 2, camera.width // 2]
+        r, g, b = (int(v) for v in image[pixel_of(camera, rim_point)])
+        assert b > 100 and r < 60
+
+
+def test_cutaway_mask_removes_only_the_quadrant_facing_the_camera():
+    points = np.array([[0.01, -0.01, 0.0], [-0.01, 0.01, 0.0], [0.01, 0.01, 0.0], [-0.01, -0.01, 0.0],
+                       [0.0, -0.01, 0.0]])
+    front_right = Camera(eye=(0.2, -0.2, 0.1), look_at=(0.0, 0.0, 0.0))  # the x > 0, y < 0 quadrant
+    assert front_right.removed_quadrant() == (1, -1)
+    assert cutaway_mask(points, front_right).tolist() == [False, True, True, True, True]
+    back_left = Camera(eye=(-0.2, 0.2, 0.1), look_at=(0.0, 0.0, 0.0))
+    assert cutaway_mask(points, back_left).tolist() == [True, False, True, True, True]
+    # The cut follows the given axis, e.g. a sheared specimen's.
+    assert cutaway_mask(points, front_right, axis_xy=(0.02, 0.0)).tolist() == [True] * 5
+
+
+def test_cutaway_hides_a_sphere_in_the_removed_quadrant_and_keeps_one_outside(small):
+    camera = Camera.for_specimen(SPECIMEN_RADIUS, SPECIMEN_HEIGHT, resolution=(320, 180))
+    assert camera.removed_quadrant() == (1, -1)
+    inside, outside = (0.012, -0.004, 0.01), (-0.004, -0.012, 0.01)
+    both = small.render_cutaway(sphere_frame([inside, outside], 0.003), camera, color_by="radius", legend=False)
+    only_outside = small.render_cutaway(sphere_frame([outside], 0.003), camera, color_by="radius", legend=False)
+    assert np.array_equal(both, only_outside)
+    assert is_white(both[pixel_of(camera, inside)])
+    assert not is_white(both[pixel_of(camera, outside)])
+    uncut = small.render(camera, sphere_center=[inside], sphere_radius=[0.003], sphere_color=[RED])
+    assert not is_white(uncut[pixel_of(camera, inside)])
+
+
+def test_views_have_the_requested_shape_dtype_and_a_colour_bar(small):
+    frame = example_frame(n=80, seed=1)
+    camera = Camera.for_specimen(frame.specimen_radius, frame.specimen_height, resolution=(320, 180))
+    cut = small.render_cutaway(frame, camera, color_by="displacement")
+    forces = small.render_forces(frame, camera)
+    for image in (cut, forces):
+        assert image.shape == (180, 320, 3) and image.dtype == np.uint8
+    # The bar's top is the colour map's last entry; nothing else in the right margin has it.
+    top = np.round(COLORMAPS["viridis"][-1] * 255)
+    margin = cut[:, int(0.8 * 320):].reshape(-1, 3).astype(float)
+    assert np.min(np.abs(margin - top).sum(axis=1)) <= 3
+    bare = small.render_cutaway(frame, camera, color_by="displacement", legend=False)
+    assert np.min(np.abs(bare[:, int(0.8 * 320):].reshape(-1, 3) - top).sum(axis=1)) > 3
+    with pytest.raises(ValueError, match="renderer is 320x180"):
+        small.render_cutaway(frame, Camera.for_specimen(0.035, 0.02))
+
+
+def test_thick_force_segment_covers_more_pixels_than_a_thin_one():
+    renderer = Renderer(640, 360)
+    camera = Camera(eye=(0.0, 0.0, 0.1), look_at=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_deg=30.0,
+                    orthographic=True, width=640, height=360)
+    strong = [[-0.015, -0.01, 0.005], [-0.015, 0.01, 0.005]]  # left part of the image
+    weak = [[[x, -0.01, 0.005], [x, 0.01, 0.005]] for x in (0.01, 0.015, 0.02)]  # right part
+    frame = sphere_frame(np.zeros((0, 3)), 0.001, segments=[strong, *weak], force=[10.0, 1.0, 1.0, 1.0],
+                         specimen_radius=0.002)
+    image = renderer.render_forces(frame, camera, legend=False)
+    drawn = np.any(image != 255, axis=2)
+    thick = np.count_nonzero(drawn[:, : int(0.35 * 640)])
+    thin = np.count_nonzero(drawn[:, int(0.6 * 640):]) / len(weak)
+    assert thin > 0
+    assert thick > 2.5 * thin
+
+
+def test_colormap_endpoints_clamping_and_degenerate_range():
+    table = np.round(COLORMAPS["viridis"] * 255).astype(np.uint8)
+    assert np.array_equal(colormap([0.0, 1.0]), table[[0, -1]])
+    assert np.array_equal(colormap([-5.0, 5.0], 0.0, 1.0), table[[0, -1]])
+    assert np.array_equal(colormap([2.0, 2.0]), table[[128, 128]])
+    assert colormap(np.zeros(0)).shape == (0, 3)
+
+
+def test_rose_diagram_bins_folds_and_averages():
+    s = 1 / math.sqrt(2)
+    normal = [[0, 0, 1], [0, 0, -1], [s, 0, s], [-s, 0, -s], [-s, 0, s], [0, 1, 0]]
+    force = [2.0, 4.0, 1.0, 3.0, 5.0, 100.0]
+    bin_deg, mean_force, density = rose_diagram(normal, force)
+    assert bin_deg.shape == (18,) and bin_deg[0] == 5.0 and bin_deg[-1] == 175.0
+    by_bin = dict(zip(bin_deg, zip(mean_force, density)))
+    assert by_bin[95.0] == pytest.approx((3.0, 0.4))  # vertical normals: 90 deg, both signs
+    assert by_bin[45.0] == pytest.approx((2.0, 0.4))  # 45 deg and its opposite, -135 deg
+    assert by_bin[135.0] == pytest.approx((5.0, 0.2))
+    assert density.sum() == pytest.approx(1.0)  # the y normal has no x-z direction and is left out
+    assert np.count_nonzero(mean_force) == 3
+
+
+def test_frame_writer_writes_due_frames_with_step_names(tmp_path):
+    writer = FrameWriter(tmp_path, every=10, resolution=(160, 90))
+    written = [writer.write(example_frame(n=20, seed=1, step=step)) for step in (0, 5, 10, 25)]
+    assert [len(w) for w in written] == [2, 0, 2, 2]
+    names = sorted(p.name for p in (tmp_path / "frames").iterdir())
+    assert names == sorted(f"{view}_{step:09d}.png" for view in ("cutaway", "forces") for step in (0, 10, 25))
+    assert iio.imread(tmp_path / "frames" / "forces_000000010.png").shape == (90, 160, 3)
+
+
+def write_results(path, steps=(0, 100)):
+    """A tiny hand-written results.h5 with two snapshots and a series."""
+    rng = np.random.default_rng(3)
+    n = 12
+    with h5py.File(path, "w") as h5:
+        series = h5.create_group("series")
+        series["step"] = np.array([0, 50, 100])
+        series["stress_ratio"] = np.array([0.0, 0.2, 0.3])
+        series["stage"] = np.array([0, 1, 1])
+        for k, step in enumerate(steps):
+            g = h5.create_group(f"snapshots/{step}")
+            g.attrs.update(time=step * 1e-6, stage="shear", ring_inner_radius=0.035, ring_height=0.00116,
+                           cap_top_z=0.02, specimen_radius=0.035, cap_bottom_position=[0.001 * k, 0.0, 0.0])
+            g["position"] = rng.uniform(-0.01, 0.01, (n, 3)) + [0.0, 0.0, 0.01]
+            g["radius"] = np.full(n, 0.0015)
+            g["velocity"] = np.zeros((n, 3))
+            g["displacement"] = rng.normal(scale=1e-4, size=(n, 3))
+            g["ring_position"] = np.array([[0.0, 0.0, 0.00058], [0.0005 * k, 0.0, 0.00174]])
+            g["contact_pairs"] = np.array([[0, 1], [2, 3], [4, 5]], dtype=np.int64)
+            g["contact_normal"] = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+            g["contact_force"] = np.array([[0.1, 0.0, -2.0], [3.0, 0.5, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_frame_from_snapshot_builds_segments_forces_and_scalars(tmp_path):
+    write_results(tmp_path / "results.h5")
+    with h5py.File(tmp_path / "results.h5", "r") as h5:
+        frame = frame_from_snapshot(h5, 100)
+        position = h5["snapshots/100/position"][()]
+    assert frame.step == 100 and frame.stage == "shear" and frame.time == pytest.approx(1e-4)
+    assert np.array_equal(frame.contact_segments[1], position[[2, 3]])
+    assert frame.contact_force.tolist() == [2.0, 3.0, 1.0]
+    assert frame.scalars["stress_ratio"] == 0.3 and "step" not in frame.scalars
+    assert frame.rose_density[9] == pytest.approx(2 / 3)  # two of three normals are vertical
+    assert frame.cap_bottom_position.tolist() == [0.001, 0.0, 0.0]
+
+
+def test_render_run_writes_pngs_and_an_animation(tmp_path):
+    write_results(tmp_path / "results.h5")
+    out = render_run(tmp_path, views=("cutaway", "forces"), resolution=(160, 90), animate=True, fps=5)
+    for view in ("cutaway", "forces"):
+        assert [p.name for p in out.frames[view]] == [f"{view}_000000000.png", f"{view}_000000100.png"]
+        assert all(p.is_file() for p in out.frames[view])
+        animation = iio.imread(out.animations[view], index=None)
+        assert animation.shape[:3] == (2, 90, 160)
+
+
+def _has_ffmpeg() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("imageio_ffmpeg") is not None
+
+
+def test_save_png_and_gif_round_trip(tmp_path):
+    images = [np.full((9, 16, 3), v, dtype=np.uint8) for v in (0, 128, 255)]
+    paths = [save_png(tmp_path / f"f{k}.png", image) for k, image in enumerate(images)]
+    assert np.array_equal(iio.imread(paths[1]), images[1])
+    out = assemble_animation(paths, tmp_path / "a.gif", fps=4)
+    assert out == tmp_path / "a.gif"
+    frames = iio.imread(out, index=None)
+    assert frames.shape[:3] == (3, 9, 16) and frames[2, 0, 0, 0] == 255
+
+
+@pytest.mark.skipif(_has_ffmpeg(), reason="checks the fallback for when imageio-ffmpeg is missing")
+def test_mp4_without_ffmpeg_falls_back_to_gif(tmp_path):
+    path = save_png(tmp_path / "f.png", np.zeros((9, 16, 3), dtype=np.uint8))
+    with pytest.warns(RuntimeWarning, match="imageio-ffmpeg"):
+        out = assemble_animation([path], tmp_path / "a.mp4")
+    assert out == tmp_path / "a.gif" and out.is_file()
