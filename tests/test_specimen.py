@@ -1,0 +1,194 @@
+"""The VDDCSS test on a small specimen: generation, servo, rings, measurement.
+
+One module-scoped run (generate -> settle -> consolidate -> slow drained
+shear) of a 30 mm x 10 mm specimen (~1,000 balls) feeds the checks.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from tdem import config, grading, observe, specimen, stages
+from tdem.specimen import CAP_BOTTOM, CAP_TOP
+
+SMALL = """
+[simulation]
+dt = 1.0e-6
+seed = 3
+[specimen]
+diameter = 0.030
+mould_height = 0.010
+porosity = 0.40
+[servo]
+max_velocity = 0.2
+every = 2
+[[stages]]
+kind = "generate"
+increments = 4
+cycles = 300
+overlap_tolerance = 0.03
+record_every = 500
+[[stages]]
+kind = "settle"
+ratio = 0.05
+record_every = 500
+[[stages]]
+kind = "consolidate"
+stress = 200.0e3
+hold_steps = 1000
+ratio = 0.05
+record_every = 500
+[[stages]]
+kind = "shear"
+strain_rate = 2.0
+target_strain = 0.02
+record_every = 500
+"""
+
+
+class Log:
+    """Records what the checks need at every record (a sink)."""
+
+    def __init__(self):
+        self.rows = []
+
+    def record(self, run, stage_index):
+        sim = run.sim
+        self.rows.append({
+            "stage": run.stage_names[stage_index],
+            "step": sim.state.step,
+            "cap_stress": float(sim.facet_loads()[CAP_TOP][2] / run.specimen.area),
+            "ring_position": sim.state.ring_position.to_numpy()[: run.specimen.rings.count].copy(),
+            "escaped": stages.escaped(run),
+        })
+
+    def stage_end(self, run, stage_index):
+        self.rows[-1]["end"] = True
+        if run.stage_names[stage_index] == "generate":
+            run.generated_radius = run.sim.model.radius[: run.sim.model.ball_count].copy()
+            run.generated_height = float(np.diff(run.sim.state.facet_point.to_numpy()[[CAP_BOTTOM, CAP_TOP], 2])[0])
+            run.generated_overlap = stages.max_overlap_ratio(run.sim)
+        if run.stage_names[stage_index] == "consolidate":
+            run.consolidated = observe.read_snapshot(run.sim)
+
+    def close(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    cfg = config.load_text(SMALL)
+    sim, spec = specimen.build_specimen(cfg)
+    log = Log()
+    stage_list = stages.build_stages(cfg)
+    run = stages.Run(sim=sim, sinks=[log], stage_names=tuple(s.name for s in stage_list), config=cfg, specimen=spec)
+    stages.run_stages(run, stage_list)
+    return run, log, cfg
+
+
+def test_generation_hits_count_and_porosity(small_run):
+    run, _, cfg = small_run
+    spec = cfg.specimen
+    g = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
+    mould_volume = math.pi * (spec.diameter / 2) ** 2 * spec.mould_height
+    expected = int(round(grading.count_for_volume(g, (1 - spec.porosity) * mould_volume)))
+    assert run.sim.model.ball_count == expected
+    # Expansion ends exactly at the sampled radii (factor^increments = 1/scale, to round-off).
+    np.testing.assert_allclose(run.generated_radius, run.specimen.target_radius, rtol=1e-12)
+    solid = 4 / 3 * math.pi * np.sum(run.generated_radius**3)
+    # The sample fills the mould at the target porosity to within the sampling
+    # of a finite number of balls (relative spread of the solid volume ~ 1/sqrt(N)).
+    assert abs((1 - solid / mould_volume) - spec.porosity) < 3 * 0.6 / math.sqrt(expected)
+    # The top cap servo lets a jammed packing relax, so the height may grow: in
+    # a 30 mm mould (15 grain diameters) the looser wall layers alone add ~0.03
+    # to the porosity of a random packing; it never ends denser than the target.
+    porosity = 1 - solid / (run.specimen.area * run.generated_height)
+    assert spec.porosity - 0.005 < porosity < spec.porosity + 0.05
+    assert run.generated_overlap < cfg.stages[0].overlap_tolerance
+
+
+def test_servo_reaches_and_holds_target(small_run):
+    _, log, cfg = small_run
+    target = cfg.stages[2].stress
+    consolidated = [r for r in log.rows if r["stage"] == "consolidate"]
+    assert abs(consolidated[-1]["cap_stress"] - target) <= 0.02 * target
+    sheared = [r for r in log.rows if r["stage"] == "shear"]
+    assert len(sheared) >= 5
+    for row in sheared:
+        assert abs(row["cap_stress"] - target) <= 0.02 * target, row
+
+
+def test_rings_stay_in_band_and_do_not_drift_without_shear(small_run):
+    run, log, _ = small_run
+    rings = run.specimen.rings
+    for row in log.rows:
+        np.testing.assert_array_equal(row["ring_position"][:, 2], rings.z_center)  # fixed in z, exactly
+    # Before shear the rings are held (generate, settle), then free under the
+    # packing's nearly balanced lateral load (consolidate): they settle into
+    # equilibrium a small fraction of a grain away and then stay there.
+    r_min = run.specimen.target_radius.min()
+    consolidation = [r["ring_position"][:, :2] for r in log.rows if r["stage"] == "consolidate"]
+    assert np.abs(consolidation[-1]).max() < 0.1 * r_min
+    assert np.abs(consolidation[-1] - consolidation[-2]).max() < 0.01 * r_min
+    # Rings never touch: only balls own contact rows, so no pebble-pebble pair exists.
+    slots = run.sim.state.slots
+    assert slots.count.shape[0] == run.sim.model.ball_count
+
+
+def test_no_particle_leaves_the_specimen(small_run):
+    run, log, _ = small_run
+    assert all(r["escaped"] is None for r in log.rows)
+    b = run.sim.model.ball_count
+    x = run.sim.state.position.to_numpy()[:b]
+    caps = run.sim.state.facet_point.to_numpy()
+    inside = (x[:, 2] > caps[CAP_BOTTOM, 2]) & (x[:, 2] < caps[CAP_TOP, 2])
+    assert inside.sum() == b
+
+
+def test_measurement_spheres_agree_with_cap_stress(small_run):
+    run, log, _ = small_run
+    snap = run.consolidated
+    m = observe.measure_specimen(snap, None, area=run.specimen.area, specimen_radius=run.specimen.radius,
+                                 cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP, bottom_start=np.zeros(3),
+                                 height_reference=None, direction_rad=0.0, signed=True)
+    sigma_zz = m.measure_stress[:, 2, 2].mean()
+    cap = m.values["vertical_stress"]
+    # Five spheres of radius 0.35 H hold ~50-100 balls each here; force-chain
+    # scatter in such small volumes is ~10 %, and ring friction (0.1) sheds a
+    # few percent of the load to the rings between cap and mid-height.
+    assert abs(sigma_zz - cap) < 0.15 * cap
+    # K0 state: horizontal stress below vertical, psi near 0.
+    assert m.measure_stress[:, 0, 0].mean() < sigma_zz
+    assert abs(m.values["psi_deg"]) < 10.0
+
+
+def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
+    import h5py
+
+    from tdem import cli
+
+    out = tmp_path / "quick"
+    code = cli.main(["run", "--out", str(out), "--set", "stages.3.target_strain=0.01",
+                     "--set", "specimen.diameter=0.024", "--set", "specimen.mould_height=0.008"])
+    assert code == 0
+    with h5py.File(out / "results.h5") as f:
+        assert {"config", "tdem_version", "arch"} <= set(f.attrs)
+        series = f["series"]
+        names = {"time", "step", "stage", "shear_strain", "shear_strain_x", "shear_strain_y", "vertical_stress",
+                 "shear_stress", "shear_stress_x", "shear_stress_y", "stress_ratio", "volumetric_strain",
+                 "height", "porosity", "coordination_number", "psi_deg", "xi_deg", "measure_stress"}
+        assert names <= set(series)
+        lengths = {len(series[n]) for n in names}
+        assert len(lengths) == 1 and lengths.pop() > 4
+        assert series["measure_stress"].shape[1:] == (5, 3, 3)
+        assert list(series.attrs["stage_names"]) == ["generate", "settle", "consolidate", "shear"]
+        stage = series["stage"][:]
+        shear = stage == 3
+        # Units: Pa, m, fraction.
+        assert np.all(np.abs(series["vertical_stress"][shear] - 200e3) < 0.05 * 200e3)
+        assert np.all((series["height"][:] > 0.005) & (series["height"][:] < 0.010))
+        assert 0.3 < series["porosity"][-1] < 0.5
+        assert series["shear_strain"][-1] >= 0.01
+        assert np.all(np.diff(series["step"][:]) > 0)
+        assert len(f["snapshots"]) >= 4  # one per stage end
