@@ -19,10 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from . import laws
 from .integrate import BLOCK, damped
 from .neighbors import F1, I1, I2, V1, V2
 
 vec3 = ti.math.vec3
+F2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,8 @@ class RingGeometry:
     inner_radius [m]: radius of the specimen face of every ring.
     height [m]; z_center: (R,) f64 mid-height of each ring [m];
     mass: (R,) f64 [kg]; pebble_radius [m]; pebble_offset: (Q, 3) f64 pebble
-    centres relative to their ring centre; pebble_ring: (Q,) i32.
+    centres relative to their ring centre; pebble_ring: (Q,) i32;
+    smooth: exact cylinder-band faces instead of pebbles (Q = 0).
     """
 
     inner_radius: float
@@ -42,6 +45,7 @@ class RingGeometry:
     pebble_radius: float
     pebble_offset: np.ndarray
     pebble_ring: np.ndarray
+    smooth: bool = False
 
     @property
     def count(self) -> int:
@@ -49,7 +53,7 @@ class RingGeometry:
 
 
 def ring_stack(inner_radius: float, cover_height: float, *, height: float, thickness: float, density: float,
-               pebble_radius: float, pebble_spacing: float) -> RingGeometry:
+               pebble_radius: float, pebble_spacing: float, smooth: bool = False) -> RingGeometry:
     """Rings of `height` stacked from z = 0 until `cover_height` is covered.
 
     One row of pebbles per ring at mid-height, centred at inner_radius +
@@ -68,10 +72,13 @@ def ring_stack(inner_radius: float, cover_height: float, *, height: float, thick
     ring_offset = np.stack([circle * np.cos(angle), circle * np.sin(angle), np.zeros(per_ring)], axis=1)
     r_mid = inner_radius + 0.5 * thickness
     mass = np.full(count, density * 2.0 * math.pi * r_mid * thickness * height)
+    if smooth:  # exact cylinder bands: no pebbles
+        per_ring = 0
+        ring_offset = np.zeros((0, 3))
     return RingGeometry(
         inner_radius=inner_radius, height=height, z_center=z_center, mass=mass, pebble_radius=r_p,
         pebble_offset=np.tile(ring_offset, (count, 1)),
-        pebble_ring=np.repeat(np.arange(count, dtype=np.int32), per_ring),
+        pebble_ring=np.repeat(np.arange(count, dtype=np.int32), per_ring), smooth=smooth,
     )
 
 
@@ -129,3 +136,66 @@ def servo_velocity(target_stress: float, stress: float, area: float, stiffness: 
     g = gain * area / (stiffness * interval_steps * dt)
     v = -g * (target_stress - stress)
     return float(max(-max_velocity, min(max_velocity, v)))
+
+
+@ti.kernel
+def smooth_ring_step(position: V1, velocity: V1, spin: V1, radius: F1, mass: F1, family_params: F2,
+                     family: ti.i32, ball_count: ti.i32, ring_count: ti.i32, ring_height: ti.f64,
+                     inner_radius: ti.f64, ring_position: V1, ring_velocity: V1, ring_mass: F1, ring_force: V1,
+                     contact_ring: I1, contact_shear: V1, contact_roll: V1, contact_active: I1, contact_force: V1,
+                     ball_force: V1, ball_torque: V1, block_force: V2, rings_free: ti.i32, alpha: ti.f64,
+                     dt: ti.f64):
+    """Smooth rings: each ring's inner face is an exact cylinder band of radius inner_radius.
+
+    A ball meets the band that holds its centre's height (one ring contact per
+    ball, so the faces of aligned rings are never counted twice); the law is
+    the ball_pebble family with the face as a flat piece (Rbar = r_ball).
+    Reactions are summed per block of balls, then per ring in block order
+    (deterministic), and drive the rings as in advance_rings.
+    """
+    for block in range((ball_count + BLOCK - 1) // BLOCK):
+        for r in range(ring_count):
+            block_force[block, r] = vec3(0.0)
+        for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
+            x = position[i]
+            ri = radius[i]
+            k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(x[2] / ring_height), ti.i32)))
+            if contact_ring[i] != k:  # moved to another ring: a new contact surface
+                contact_ring[i] = k
+                contact_shear[i] = vec3(0.0)
+                contact_roll[i] = vec3(0.0)
+                contact_active[i] = 0
+            planar = vec3(x[0] - ring_position[k][0], x[1] - ring_position[k][1], 0.0)
+            rho = planar.norm()
+            overlap = ri + rho - inner_radius
+            if overlap > 0.0 and rho > 0.0:
+                outward = planar / rho
+                normal = -outward  # piece 1 the ring face, piece 2 the ball
+                c = laws.rrlinear_constants(family_params, family, -1.0, ri, ring_mass[k], mass[i])
+                arm = (ri - 0.5 * overlap) * outward
+                rel_velocity = velocity[i] + spin[i].cross(arm) - ring_velocity[k]
+                res = laws.rrlinear(c, overlap, normal, rel_velocity, spin[i], 0.5 * spin[i], contact_shear[i],
+                                    contact_roll[i], contact_active[i], dt)
+                contact_shear[i] = res.shear_spring
+                contact_roll[i] = res.roll_moment
+                contact_active[i] = 1
+                contact_force[i] = res.force
+                ball_force[i] += res.force
+                ball_torque[i] += arm.cross(res.force) + res.moment
+                block_force[block, k] -= res.force
+            elif contact_active[i] == 1:
+                contact_shear[i] = vec3(0.0)
+                contact_roll[i] = vec3(0.0)
+                contact_active[i] = 0
+                contact_force[i] = vec3(0.0)
+    for r in range(ring_count):
+        force = vec3(0.0)
+        for block in range((ball_count + BLOCK - 1) // BLOCK):
+            force += block_force[block, r]
+        ring_force[r] = force
+        v = vec3(0.0)
+        if rings_free == 1:
+            v = ring_velocity[r] + damped(vec3(force[0], force[1], 0.0), ring_velocity[r], alpha) / ring_mass[r] * dt
+            v[2] = 0.0
+        ring_velocity[r] = v
+        ring_position[r] += v * dt

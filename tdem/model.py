@@ -126,7 +126,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
     ball_mass = sphere_mass(ball_radius, ball_density)
     radius, mass, inertia, body = [ball_radius], [ball_mass], [0.4 * ball_mass * ball_radius**2], \
         [np.full(len(ball_radius), -1, np.int32)]
-    if rings is not None:
+    if rings is not None and len(rings.pebble_ring):
         pebbles = len(rings.pebble_ring)
         radius.append(np.full(pebbles, rings.pebble_radius))
         mass.append(rings.mass[rings.pebble_ring])

@@ -24,7 +24,7 @@ class Snapshot:
     contact_i, contact_j: (C,) ball-ball pairs; contact_force: (C, 3) on ball j [N];
     contact_normal: (C, 3) unit i -> j; contact_point: (C, 3) [m].
     wall_ball: (W,) ball of each ball-pebble/ball-facet contact; wall_force: (W, 3) on the ball [N];
-    wall_point: (W, 3) [m]; wall_kind: (W,) 0 pebble, 1 facet (index in wall_index).
+    wall_point: (W, 3) [m]; wall_kind: (W,) 0 pebble, 1 facet, 2 smooth ring (index in wall_index).
     facet_point: (F, 3) [m]; facet_load: (F, 3) force of the balls on each facet [N].
     ring_position: (R, 3) [m].
     """
@@ -78,17 +78,29 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     f_point = position[f_rows] - (0.5 * (radius[f_rows] + gap))[:, None] * facet_normal
 
     ring_count = m.rings.count if m.rings is not None else 0
+    r_rows = ring_of = np.zeros(0, np.int64)
+    r_force = r_point = np.zeros((0, 3))
+    if m.rings is not None and m.rings.smooth:
+        r_rows = np.flatnonzero(s.ring_active.to_numpy()[:b] == 1)
+        r_force = s.ring_contact_force.to_numpy()[:b][r_rows]
+        ring_xy = s.ring_position.to_numpy()[:ring_count, :2]
+        ring_of = s.ring_contact.to_numpy()[:b][r_rows]
+        planar = position[r_rows, :2] - ring_xy[ring_of]
+        outward = planar / np.linalg.norm(planar, axis=1, keepdims=True)
+        r_point = position[r_rows].copy()
+        r_point[:, :2] = ring_xy[ring_of] + m.rings.inner_radius * outward
     return Snapshot(
         step=s.step, time=sim.time,
         position=position, velocity=s.velocity.to_numpy()[:b], spin=s.spin.to_numpy()[:b], radius=radius[:b],
         contact_i=rows[is_ball], contact_j=partner[is_ball], contact_force=force[is_ball],
         contact_normal=normal[is_ball], contact_point=point[is_ball],
         # A pebble is piece 2 of its contact: the ball receives -F.
-        wall_ball=np.concatenate([rows[~is_ball], f_rows]),
-        wall_force=np.vstack([-force[~is_ball], facet_force]),
-        wall_point=np.vstack([point[~is_ball], f_point]),
-        wall_kind=np.concatenate([np.zeros((~is_ball).sum(), np.int8), np.ones(len(f_rows), np.int8)]),
-        wall_index=np.concatenate([partner[~is_ball], f_cols]),
+        wall_ball=np.concatenate([rows[~is_ball], f_rows, r_rows]),
+        wall_force=np.vstack([-force[~is_ball], facet_force, r_force]),
+        wall_point=np.vstack([point[~is_ball], f_point, r_point]),
+        wall_kind=np.concatenate([np.zeros((~is_ball).sum(), np.int8), np.ones(len(f_rows), np.int8),
+                                  np.full(len(r_rows), 2, np.int8)]),
+        wall_index=np.concatenate([partner[~is_ball], f_cols, ring_of]),
         facet_point=facet_point, facet_load=sim.facet_loads(),
         ring_position=s.ring_position.to_numpy()[:ring_count],
     )

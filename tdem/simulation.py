@@ -15,7 +15,7 @@ import taichi as ti
 
 from . import boundaries, contacts, integrate, neighbors
 from .config import Config
-from .model import Model, build_model
+from .model import BALL_PEBBLE, Model, build_model
 from .state import Control, State
 
 MAX_CHECK_INTERVAL = 20
@@ -73,12 +73,19 @@ class Simulation:
                 slots.force, slots.torque, m.facet_count, s.facet_point, m.d_facet_normal,
                 c.d_facet_velocity, s.facet_shear, s.facet_roll, s.facet_active, s.facet_force,
                 s.ball_force, s.ball_torque, m.dt)
+            if m.rings is not None and m.rings.smooth:  # adds the ring faces' loads before the gather
+                boundaries.smooth_ring_step(
+                    s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_family_params, BALL_PEBBLE,
+                    m.ball_count, m.rings.count, m.rings.height, m.rings.inner_radius, s.ring_position,
+                    s.ring_velocity, m.d_ring_mass, s.ring_force, s.ring_contact, s.ring_shear, s.ring_roll,
+                    s.ring_active, s.ring_contact_force, s.ball_force, s.ball_torque, s.ring_block_force,
+                    int(c.rings_free), m.local_damping, m.dt)
             integrate.gather_and_integrate(
                 s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
                 s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
                 c.gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
                 m.facet_count, s.facet_point, c.d_facet_velocity)
-            if m.rings is not None:
+            if m.rings is not None and not m.rings.smooth:
                 boundaries.advance_rings(
                     s.position, s.velocity, slots.force, s.reverse.count, s.reverse.slot, m.ball_count,
                     m.rings.count, len(m.rings.pebble_ring) // m.rings.count, m.d_pebble_offset,

@@ -58,7 +58,7 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     target_radius = ball_radii(config, rng)
     rings = ring_stack(radius, spec.ring_cover * spec.mould_height, height=ring_cfg.height, thickness=ring_cfg.thickness,
                        density=ring_cfg.density, pebble_radius=ring_cfg.pebble_radius,
-                       pebble_spacing=ring_cfg.pebble_spacing)
+                       pebble_spacing=ring_cfg.pebble_spacing, smooth=ring_cfg.kind == "smooth")
     # Keep the balls a pebble-free margin away from the ring face and caps.
     margin = 0.02 * float(target_radius.min())
     mould = generate.Cylinder(radius - margin, margin, spec.mould_height - margin)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from .integrate import BLOCK
 from .model import Model
 from .neighbors import ContactSlots, ReverseList
 
@@ -51,7 +52,8 @@ class State:
 
     ARRAY_NAMES = ("position", "velocity", "spin", "reference_position", "facet_point",
                    "facet_shear", "facet_roll", "facet_active", "facet_force", "motion",
-                   "ring_position", "ring_velocity")
+                   "ring_position", "ring_velocity", "ring_contact", "ring_shear", "ring_roll", "ring_active",
+                   "ring_contact_force")
 
     def __init__(self, model: Model, position: np.ndarray, velocity: np.ndarray, spin: np.ndarray,
                  facet_point: np.ndarray):
@@ -76,6 +78,15 @@ class State:
         self.ring_position = _vec3(ring_count, ring_centre)
         self.ring_velocity = _vec3(ring_count)
         self.ring_force = _vec3(ring_count)
+        # Smooth rings: one ring contact per ball (ring index, history, force on the ball).
+        self.ring_contact = ti.ndarray(ti.i32, shape=max(b, 1))
+        self.ring_contact.fill(-1)
+        self.ring_shear = _vec3(b)
+        self.ring_roll = _vec3(b)
+        self.ring_active = ti.ndarray(ti.i32, shape=max(b, 1))
+        self.ring_active.fill(0)
+        self.ring_contact_force = _vec3(b)
+        self.ring_block_force = _table((b + BLOCK - 1) // BLOCK, ring_count, ti.f64, True)
         self.motion = ti.ndarray(ti.f64, shape=2)
         self.motion.fill(0.0)
         self.slots = ContactSlots(b, model.initial_slots)

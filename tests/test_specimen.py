@@ -164,14 +164,29 @@ def test_measurement_spheres_agree_with_cap_stress(small_run):
 
 
 def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
+    """The embedded quick case (shrunk) end to end, with rerun pointed at a dead port and PNG frames."""
+    import socket
+    import time
+
     import h5py
 
     from tdem import cli
 
+    with socket.socket() as probe:  # a free port: nothing listens there once closed
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
     out = tmp_path / "quick"
-    code = cli.main(["run", "--out", str(out), "--set", "stages.3.target_strain=0.01",
-                     "--set", "specimen.diameter=0.024", "--set", "specimen.mould_height=0.008"])
+    start = time.perf_counter()
+    with pytest.warns(RuntimeWarning, match="no Rerun viewer"):
+        code = cli.main(["run", "--out", str(out), "--set", "stages.3.target_strain=0.01",
+                         "--set", "specimen.diameter=0.024", "--set", "specimen.mould_height=0.008",
+                         "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy", "--log-every", "3000",
+                         "--frame-every", "6000"])
     assert code == 0
+    assert time.perf_counter() - start < 300  # the dead viewer did not stall the run
+    assert (out / "tdem.rrd").stat().st_size > 0
+    frames = sorted((out / "frames").glob("*.png"))
+    assert any("cutaway" in p.name for p in frames) and any("forces" in p.name for p in frames)
     with h5py.File(out / "results.h5") as f:
         assert {"config", "tdem_version", "arch"} <= set(f.attrs)
         series = f["series"]
@@ -192,3 +207,27 @@ def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
         assert series["shear_strain"][-1] >= 0.01
         assert np.all(np.diff(series["step"][:]) > 0)
         assert len(f["snapshots"]) >= 4  # one per stage end
+
+
+def test_smooth_rings_confine_and_consolidate():
+    """ring.kind = "smooth": exact cylinder-band faces hold the specimen through consolidation."""
+    text = SMALL.replace('[servo]', '[ring]\nkind = "smooth"\n[servo]')
+    text = text[: text.index('[[stages]]\nkind = "shear"')]
+    cfg = config.load_text(text)
+    sim, spec = specimen.build_specimen(cfg)
+    assert sim.model.particle_count == sim.model.ball_count  # no pebbles
+    log = Log()
+    stage_list = stages.build_stages(cfg)
+    run = stages.Run(sim=sim, sinks=[log], stage_names=tuple(s.name for s in stage_list), config=cfg, specimen=spec)
+    stages.run_stages(run, stage_list)
+    assert all(r["escaped"] is None for r in log.rows)
+    target = cfg.stages[2].stress
+    assert abs(log.rows[-1]["cap_stress"] - target) <= 0.02 * target
+    np.testing.assert_array_equal(log.rows[-1]["ring_position"][:, 2], spec.rings.z_center)
+    # The faces carry the lateral stress: every ring near the balls has a load, and
+    # no ball centre is past the face.
+    snap = observe.read_snapshot(sim)
+    ring_contacts = snap.wall_kind == 2
+    assert ring_contacts.sum() > 0.1 * sim.model.ball_count
+    radial = np.hypot(snap.position[:, 0], snap.position[:, 1])
+    assert radial.max() < spec.radius

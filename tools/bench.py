@@ -16,6 +16,7 @@ import argparse
 import math
 import platform
 import time
+import tomllib
 
 import numpy as np
 
@@ -71,7 +72,10 @@ def main() -> None:
     porosity = 0.40
     box = (generate.solid_volume(radius) / (1 - porosity)) ** (1 / 3)
     domain = generate.Box((-box / 2, -box / 2, 0.0), (box / 2, box / 2, box))
-    cfg = config.load_text(build_config_text(box, box))
+    # Balls are placed here, not listed: build the sections without the whole-run checks.
+    problems: list[str] = []
+    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box)), "", problems)
+    assert not problems, problems
     scale = generate.initial_scale(radius, domain)
     position = generate.place_on_lattice(radius, domain, scale, rng)
     model = build_model(cfg, radius * scale, np.full(args.n, 2650.0))
