@@ -21,6 +21,35 @@ def default_config_text() -> str:
     return resources.files("tdem").joinpath("default.toml").read_text()
 
 
+def _viz_sinks(config, args: argparse.Namespace, out: Path, spec, recorder) -> list:
+    """rerun and PNG-frame sinks; command-line flags override the config's [viz]."""
+    from .sinks import VizSink
+
+    viz = config.viz
+    sinks = []
+    mode = args.rerun[0] if args.rerun else viz.rerun
+    url = args.rerun[1] if args.rerun and len(args.rerun) > 1 else (viz.rerun_url or None)
+    color_by = args.color_by or viz.color_by
+    if mode != "none":
+        from .viz.rerun_log import RerunLogger
+
+        logger = RerunLogger(out, mode=mode, url=url, port=args.rerun_port or viz.rerun_port, color_by=color_by,
+                             forces=args.forces or viz.forces, specimen_radius=spec.radius,
+                             specimen_height=spec.mould_height)
+        print(f"tdem: rerun {logger.mode} -> {logger.path}" + (f", viewer URL {logger.url}" if logger.url else ""),
+              file=sys.stderr)
+        sinks.append(VizSink(logger, recorder, args.log_every or viz.log_every))
+    frame_every = args.frame_every if args.frame_every is not None else viz.frame_every
+    if frame_every:
+        from .viz.frames import FrameWriter
+
+        # Frames colour by a per-particle field; "stage" colouring is rerun's only.
+        frame_color = color_by if color_by in ("displacement", "velocity") else "displacement"
+        frames = FrameWriter(out, every=1, resolution=tuple(viz.resolution), color_by=frame_color)
+        sinks.append(VizSink(frames, recorder, frame_every))
+    return sinks
+
+
 def _run(args: argparse.Namespace) -> int:
     try:
         if args.config is None:
@@ -43,21 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         sim, spec = specimen.build_specimen(config)
         recorder = sink_types.Recorder()
         sinks.append(sink_types.SeriesSink(writer, recorder, config.output.snapshot_every))
-        if args.rerun:
-            from .viz.rerun_log import RerunLogger
-
-            mode, url = args.rerun[0], (args.rerun[1] if len(args.rerun) > 1 else None)
-            logger = RerunLogger(out, mode=mode, url=url, port=args.rerun_port, color_by=args.color_by,
-                                 forces=args.forces, specimen_radius=spec.radius,
-                                 specimen_height=spec.mould_height)
-            print(f"tdem: rerun {logger.mode} -> {logger.path}" + (f", viewer URL {logger.url}" if logger.url else ""),
-                  file=sys.stderr)
-            sinks.append(sink_types.VizSink(logger, recorder, args.log_every))
-        if args.frame_every:
-            from .viz.frames import FrameWriter
-
-            sinks.append(sink_types.VizSink(FrameWriter(out, every=1, color_by=args.color_by), recorder,
-                                            args.frame_every))
+        sinks += _viz_sinks(config, args, out, spec, recorder)
     else:
         sim, spec = simulation.from_config(config), None
         if config.output.trajectory:
@@ -88,13 +103,14 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--rerun", nargs="+", metavar=("MODE", "URL"),
                      help="rerun logging: 'save' (DIR/tdem.rrd), 'serve' (gRPC on 127.0.0.1, also saves) "
                           "or 'connect URL' (falls back to saving if nothing listens)")
-    run.add_argument("--rerun-port", type=int, default=9876, help="port for --rerun serve")
-    run.add_argument("--log-every", type=int, default=5000, help="steps between rerun logs")
-    run.add_argument("--frame-every", type=int, default=0, help="steps between PNG frames in DIR/frames (0: none)")
-    run.add_argument("--color-by", default="displacement", choices=("displacement", "velocity", "stage"),
-                     help="particle colour in rerun and frames")
-    run.add_argument("--forces", default="all", choices=("all", "above_mean", "none"),
-                     help="which contact forces rerun logs")
+    run.add_argument("--rerun-port", type=int, help="port for --rerun serve (default viz.rerun_port)")
+    run.add_argument("--log-every", type=int, help="steps between rerun logs (default viz.log_every)")
+    run.add_argument("--frame-every", type=int, help="steps between PNG frames in DIR/frames, 0 none "
+                                                      "(default viz.frame_every)")
+    run.add_argument("--color-by", choices=("displacement", "velocity", "stage"),
+                     help="particle colour in rerun and frames (default viz.color_by)")
+    run.add_argument("--forces", choices=("all", "above_mean", "none"),
+                     help="which contact forces rerun logs (default viz.forces)")
     render = sub.add_parser("render", help="render PNG frames (and an animation) from a run's snapshots")
     render.add_argument("run_dir", help="a directory holding results.h5")
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view")

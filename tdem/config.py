@@ -225,6 +225,21 @@ class ServoConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class VizConfig:
+    """Live and headless visualisation; the matching command-line flags override these."""
+
+    rerun: str = _f("none", choices=("none", "save", "serve", "connect"),
+                    doc="save: DIR/tdem.rrd; serve: gRPC on 127.0.0.1 (+ file); connect: to rerun_url (+ file)")
+    rerun_url: str = _f("", doc="viewer URL for rerun = connect, e.g. rerun+http://127.0.0.1:9876/proxy")
+    rerun_port: int = _f(9876, min=1, max=65535, doc="port for rerun = serve")
+    log_every: int = _f(5000, gt=0, doc="steps between rerun logs")
+    forces: str = _f("all", choices=("all", "above_mean", "none"), doc="contact forces rerun logs")
+    frame_every: int = _f(0, min=0, doc="steps between PNG frames in DIR/frames; 0 = none")
+    resolution: tuple[int, int] = _f((1280, 720), doc="PNG frame width, height [px]")
+    color_by: str = _f("displacement", choices=("displacement", "velocity", "stage"))
+
+
+@dataclass(frozen=True, kw_only=True)
 class OutputConfig:
     """What is written to DIR/results.h5."""
 
@@ -246,6 +261,7 @@ class Config:
     contact: ContactConfig = field(default_factory=ContactConfig)
     neighbors: NeighborConfig = field(default_factory=NeighborConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
     specimen: SpecimenConfig | None = None
     ring: RingConfig = field(default_factory=RingConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
@@ -366,6 +382,10 @@ def _check_whole(config: Config, problems: list[str]) -> None:
             problems.append(f"facets[{i}].normal: must be non-zero")
     if not config.stages:
         problems.append("stages: at least one [[stages]] entry is required")
+    if config.viz.rerun == "connect" and not config.viz.rerun_url:
+        problems.append("viz.rerun_url: required when viz.rerun = 'connect'")
+    if min(config.viz.resolution) < 16:
+        problems.append(f"viz.resolution: must be at least 16 x 16 px, got {list(config.viz.resolution)}")
     specimen_kinds = {"generate", "settle", "consolidate", "shear"}
     if config.specimen is None:
         for i, stage in enumerate(config.stages):

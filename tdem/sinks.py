@@ -61,6 +61,8 @@ class SeriesSink:
     def stage_end(self, run, stage_index: int) -> None:
         self.recorder.update(run)
         self._snapshot(run, stage_index)
+        self.writer.series.attrs["stage_seconds"] = np.array(run.stage_seconds)  # wall clock [s]
+        self.writer.series.attrs["stage_steps"] = np.array(run.stage_steps)
 
     def _snapshot(self, run, stage_index: int) -> None:
         step = run.sim.state.step
@@ -127,8 +129,11 @@ class ProgressSink:
         self.stream.flush()
 
     def stage_end(self, run, stage_index: int) -> None:
-        if self.tty:
-            self.stream.write("\n")
+        steps, seconds = run.stage_steps[stage_index], run.stage_seconds[stage_index]
+        self.stream.write(("\n" if self.tty else "") + f"[{stage_index + 1}/{len(run.stages)} "
+                          f"{run.stages[stage_index].name}] done: {steps} steps in {seconds:.1f} s "
+                          f"({steps / max(seconds, 1e-9):.0f} steps/s)\n")
+        self.stream.flush()
 
     def close(self) -> None:
         pass

@@ -8,6 +8,7 @@ it is done, and has a step budget; running out of budget is a failure
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -54,6 +55,8 @@ class Run:
     stage_index: int = 0
     stages: list = field(default_factory=list)
     stage_start_position: np.ndarray | None = None
+    stage_seconds: list = field(default_factory=list)
+    stage_steps: list = field(default_factory=list)
 
 
 class Stage:
@@ -109,6 +112,7 @@ def run_stages(run: Run, stages: list) -> None:
     run.stages = stages
     for index, stage in enumerate(stages):
         run.stage_index = index
+        wall_start = time.perf_counter()
         stage.setup(run)
         run.stage_start_position = sim.state.position.to_numpy()[: sim.model.ball_count]
         start = sim.state.step
@@ -132,6 +136,8 @@ def run_stages(run: Run, stages: list) -> None:
                     _record(run, index)
                     raise RunFailed(stage.name, sim.state.step, cause)
                 _record(run, index)
+        run.stage_seconds.append(time.perf_counter() - wall_start)
+        run.stage_steps.append(sim.state.step - start)
         for sink in run.sinks:
             if hasattr(sink, "stage_end"):
                 sink.stage_end(run, index)

@@ -177,3 +177,21 @@ def test_cli_bad_config_subprocess_exit_code(tmp_path):
     assert "Traceback" not in proc.stderr + proc.stdout
     assert "[Taichi]" not in proc.stderr + proc.stdout  # exits before Taichi is imported
     assert not (tmp_path / "o").exists()
+
+
+def test_viz_section_checks_its_keys():
+    """[viz] choices and the connect-needs-a-URL rule are config errors naming the key."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "configs" / "quick.toml").read_text()
+    with pytest.raises(config.ConfigError) as err:
+        config.load_text(text, ("viz.rerun=connect", "viz.color_by=rainbow", "viz.resolution=[4, 4]"))
+    problems = "\n".join(err.value.problems)
+    assert "viz.color_by: must be one of" in problems
+    assert "viz.rerun_url: required when viz.rerun = 'connect'" not in problems  # reported after field errors
+    with pytest.raises(config.ConfigError) as err:
+        config.load_text(text, ("viz.rerun=connect", "viz.resolution=[4, 4]"))
+    assert err.value.problems == ["viz.rerun_url: required when viz.rerun = 'connect'",
+                                  "viz.resolution: must be at least 16 x 16 px, got [4, 4]"]
+    ok = config.load_text(text, ("viz.rerun=save", "viz.frame_every=500"))
+    assert ok.viz.rerun == "save" and ok.viz.frame_every == 500
