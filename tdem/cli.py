@@ -61,6 +61,7 @@ def _run(args: argparse.Namespace) -> int:
         return EXIT_BAD_CONFIG
 
     from . import io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
+    from .model import critical_timestep
 
     arch = runtime.init(config.simulation.arch)
     out = Path(args.out)
@@ -77,6 +78,12 @@ def _run(args: argparse.Namespace) -> int:
         sim, spec = simulation.from_config(config), None
         if config.output.trajectory:
             sinks.append(sink_types.TrajectorySink(writer))
+    # sqrt(m/k) grows with the radius: judge the specimen at its final size.
+    critical = critical_timestep(sim.model) / (spec.initial_scale if spec is not None else 1.0)
+    if config.simulation.dt > 0.5 * critical:
+        print(f"tdem: warning: simulation.dt = {config.simulation.dt:g} s is above half the critical time step "
+              f"{critical:.3g} s of the smallest ball on its stiffest contact; expect an unstable run",
+              file=sys.stderr)
     run = stages.Run(sim=sim, sinks=sinks, stage_names=names, config=config, specimen=spec)
     try:
         stages.run_stages(run, stage_list)

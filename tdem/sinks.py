@@ -26,7 +26,13 @@ class Recorder:
     def update(self, run) -> None:
         if run.sim.state.step == self.step:
             return
-        self.previous = self.snapshot
+        # Strain increments come from displacements since `previous`: keep a
+        # baseline of at least half a record interval so a stage-end record a
+        # few steps after the last one does not divide noise by a tiny dt.
+        min_interval = run.stages[run.stage_index].record_every // 2 if run.stages else 0
+        if self.snapshot is not None and (self.previous is None
+                                          or run.sim.state.step - self.snapshot.step >= min_interval):
+            self.previous = self.snapshot
         self.snapshot = observe.read_snapshot(run.sim)
         self.step = run.sim.state.step
         self.measurement = None
