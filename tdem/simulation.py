@@ -1,6 +1,6 @@
 """The time stepper: neighbours (when the skin is used up) -> contacts -> integrate.
 
-Two kernel launches a step and no host round-trip: the rebuild check reads
+Two kernel launches a step (three with rings) and no host round-trip: the rebuild check reads
 the device's displacement record only every few steps, as many as the fastest
 particle allows (it may use at most a quarter of the remaining half-skin a step
 at twice its last speed), never more than MAX_CHECK_INTERVAL.
@@ -135,7 +135,6 @@ class Simulation:
         """Load a state exported by State.to_arrays and continue from it exactly."""
         self.state.load_arrays(arrays)
         self.state.reverse = self.search.reverse_for(self.state.slots, self.state.reverse)
-
 
 
 def from_config(config: Config) -> Simulation:

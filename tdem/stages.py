@@ -14,7 +14,10 @@ from typing import Protocol
 
 import numpy as np
 
+from . import boundaries, laws
+from .model import BALL_FACET
 from .simulation import Simulation
+from .specimen import CAP_BOTTOM, CAP_TOP
 
 
 class RunFailed(Exception):
@@ -81,6 +84,9 @@ class Stage:
     def update(self, run: "Run") -> None:
         pass
 
+    def finish(self, run: "Run") -> None:
+        """Called once when the stop condition is met."""
+
     def progress(self, run: "Run") -> str:
         return ""
 
@@ -118,11 +124,14 @@ def run_stages(run: Run, stages: list) -> None:
         start = sim.state.step
         if index == 0:
             _record(run, index)
-        while not stage.done(run):
+        finished = stage.done(run)
+        while not finished:
             taken = sim.state.step - start
             if taken >= stage.budget:
+                status = stage.progress(run)
                 raise RunFailed(stage.name, sim.state.step,
-                                f"stop condition not reached within its budget of {stage.budget} steps")
+                                f"stop condition not reached within its budget of {stage.budget} steps"
+                                + (f" ({status})" if status else ""))
             to_record = stage.record_every - taken % stage.record_every
             chunk = max(1, min(to_record, stage.steps_until_update(run), stage.budget - taken))
             try:
@@ -130,12 +139,14 @@ def run_stages(run: Run, stages: list) -> None:
             except FloatingPointError as err:
                 raise RunFailed(stage.name, sim.state.step, str(err)) from None
             stage.update(run)
-            if (sim.state.step - start) % stage.record_every == 0 or stage.done(run):
+            finished = stage.done(run)
+            if (sim.state.step - start) % stage.record_every == 0 or finished:
                 cause = check_state(sim) or (run.specimen is not None and escaped(run))
                 if cause:
                     _record(run, index)
                     raise RunFailed(stage.name, sim.state.step, cause)
                 _record(run, index)
+        stage.finish(run)
         run.stage_seconds.append(time.perf_counter() - wall_start)
         run.stage_steps.append(sim.state.step - start)
         for sink in run.sinks:
@@ -145,8 +156,6 @@ def run_stages(run: Run, stages: list) -> None:
 
 def escaped(run: Run) -> str | None:
     """A cause of failure if balls left the specimen: past the ring face or the caps."""
-    from .specimen import CAP_BOTTOM, CAP_TOP
-
     sim, rings = run.sim, run.specimen.rings
     b = sim.model.ball_count
     x = sim.state.position.to_numpy()[:b]
@@ -171,13 +180,10 @@ def _record(run: Run, stage_index: int) -> None:
 
 def cap_state(run: Run) -> tuple[float, float, float]:
     """(vertical stress [Pa], height [m], summed top-cap contact stiffness [N/m])."""
-    from . import boundaries
-    from .specimen import CAP_BOTTOM, CAP_TOP
-
     sim = run.sim
     load = sim.facet_loads()
     points = sim.state.facet_point.to_numpy()
-    emod = float(sim.model.family_params[1, 0])
+    emod = float(sim.model.family_params[BALL_FACET, laws.EMOD])
     stiffness = boundaries.facet_contact_stiffness(sim.state.facet_active, sim.model.d_radius,
                                                    sim.model.ball_count, CAP_TOP, emod)
     return float(load[CAP_TOP][2] / run.specimen.area), float(points[CAP_TOP][2] - points[CAP_BOTTOM][2]), stiffness
@@ -192,9 +198,6 @@ class Servo:
         self.height = 0.0
 
     def update(self, run: Run, target: float) -> None:
-        from . import boundaries
-        from .specimen import CAP_TOP
-
         self.stress, self.height, stiffness = cap_state(run)
         cfg = self.config
         v = boundaries.servo_velocity(target, self.stress, run.specimen.area, stiffness, gain=cfg.gain,
@@ -226,7 +229,6 @@ class GenerateStage(Stage):
         self.factor = (1.0 / run.specimen.initial_scale) ** (1.0 / self.config.increments)
         # Frictionless expansion (PFC4 practice): friction would jam the packing
         # far looser than the target porosity; working values return at the end.
-        from . import laws
         self.working_params = run.sim.model.family_params.copy()
         params = self.working_params.copy()
         params[:, laws.FRIC] *= self.config.friction_factor
@@ -257,12 +259,11 @@ class GenerateStage(Stage):
             self.last_increment = run.sim.state.step - self.config.cycles // 2
 
     def done(self, run: Run) -> bool:
-        finished = self.done_increments == self.config.increments and self.overlap < self.config.overlap_tolerance
-        if finished:
-            from .specimen import CAP_TOP
-            run.sim.set_friction(self.working_params)
-            run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
-        return finished
+        return self.done_increments == self.config.increments and self.overlap < self.config.overlap_tolerance
+
+    def finish(self, run: Run) -> None:
+        run.sim.set_friction(self.working_params)
+        run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
 
     def progress(self, run: Run) -> str:
         return (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
@@ -322,10 +323,10 @@ class ConsolidateStage(Stage):
             self.in_tolerance_since = None
 
     def done(self, run: Run) -> bool:
-        if self.in_tolerance_since is None or self.ratio >= self.config.ratio:
-            return False
+        return self.in_tolerance_since is not None and self.ratio < self.config.ratio
+
+    def finish(self, run: Run) -> None:
         run.height_reference = self.servo.height
-        return True
 
     def progress(self, run: Run) -> str:
         return f"vertical stress {self.servo.stress / 1e3:.1f} kPa"
@@ -349,8 +350,6 @@ class ShearStage(Stage):
     """Bottom cap along the shear path at the strain rate; top cap servoed (drained) or held."""
 
     def setup(self, run: Run) -> None:
-        from .specimen import CAP_BOTTOM
-
         super().setup(run)
         cfg = self.config
         run.sim.control.gravity = tuple(float(g) for g in run.sim.model.gravity)
@@ -359,7 +358,6 @@ class ShearStage(Stage):
         self.servo = Servo(run.config.servo)
         self.servo.update(run, self.target)
         if cfg.mode == "constant_volume":
-            from .specimen import CAP_TOP
             run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
         if run.height_reference is None:
             run.height_reference = self.servo.height
@@ -381,8 +379,6 @@ class ShearStage(Stage):
         return self.omega * self.taken(run) * run.sim.model.dt
 
     def _set_cap_velocity(self, run: Run) -> None:
-        from .specimen import CAP_BOTTOM
-
         cfg = self.config
         if cfg.path == "monotonic":
             rate_along, rate_across = cfg.strain_rate, 0.0
@@ -398,8 +394,6 @@ class ShearStage(Stage):
         return every - self.taken(run) % every
 
     def update(self, run: Run) -> None:
-        from .specimen import CAP_BOTTOM
-
         if self.config.mode == "drained":
             self.servo.update(run, self.target)
         else:

@@ -231,3 +231,55 @@ def test_smooth_rings_confine_and_consolidate():
     assert ring_contacts.sum() > 0.1 * sim.model.ball_count
     radial = np.hypot(snap.position[:, 0], snap.position[:, 1])
     assert radial.max() < spec.radius
+
+
+@pytest.mark.parametrize("kind", ["cyclic", "circle", "oval", "figure8"])
+def test_shear_paths_start_at_zero_and_have_consistent_rates(kind):
+    path, rate = stages.shear_path(kind, 0.05)
+    assert path(0.0) == (0.0, 0.0)
+    for phi in np.linspace(0.0, 2 * math.pi, 17):
+        h = 1e-6
+        numeric = (np.array(path(phi + h)) - np.array(path(phi - h))) / (2 * h)
+        np.testing.assert_allclose(rate(phi), numeric, atol=1e-8)
+    np.testing.assert_allclose(path(2 * math.pi), (0.0, 0.0), atol=1e-15)  # closed paths
+    if kind == "circle":  # radius A about (0, A)
+        for phi in np.linspace(0.0, 2 * math.pi, 9):
+            along, across = path(phi)
+            assert math.hypot(along, across - 0.05) == pytest.approx(0.05, rel=1e-12)
+
+
+def _continue(small_run, **shear):
+    """Run one more shear stage on the small specimen (after its drained shear)."""
+    run, _, cfg = small_run
+    stage_cfg = config.ShearStage(record_every=500, **shear)
+    follow = stages.Run(sim=run.sim, sinks=[], stage_names=("more",), config=cfg, specimen=run.specimen,
+                        vertical_target=run.vertical_target, height_reference=run.height_reference)
+    stage = stages.ShearStage(stage_cfg)
+    top_before = run.sim.state.facet_point.to_numpy()[CAP_TOP].copy()
+    stages.run_stages(follow, [stage])
+    return follow, stage, top_before
+
+
+def test_constant_volume_shear_holds_the_height(small_run):
+    follow, stage, top_before = _continue(small_run, mode="constant_volume", strain_rate=2.0, target_strain=0.005)
+    top = follow.sim.state.facet_point.to_numpy()[CAP_TOP]
+    np.testing.assert_array_equal(top, top_before)  # the top cap never moves
+    assert stage.strain >= 0.005
+    assert stages.escaped(follow) is None
+
+
+def test_circle_path_moves_the_bottom_cap_along_the_circle(small_run):
+    amplitude = 0.004
+    follow, stage, _ = _continue(small_run, path="circle", amplitude=amplitude, cycles=0.25, strain_rate=2.0,
+                                 direction_deg=30.0)
+    cap = follow.sim.state.facet_point.to_numpy()[CAP_BOTTOM]
+    displacement = cap - follow.shear_start
+    height = stage.servo.height
+    path, _ = stages.shear_path("circle", amplitude)
+    along, across = path(stage._phase(follow))
+    expected = height * (along * stage.along + across * stage.across)
+    # The cap velocity is the path's rate at each servo update (every 2 steps)
+    # times the current height: the error is that sampling plus height drift,
+    # far below 2 % of the amplitude.
+    assert np.linalg.norm(displacement - expected) < 0.02 * amplitude * height
+    assert abs(displacement[2]) == 0.0
