@@ -105,16 +105,15 @@ def advance_rings(position: V1, velocity: V1, partner_force: V2, reverse_count: 
         ring_velocity[r] = v
         ring_position[r] += v * dt
     pebble_count = ring_count * pebbles_per_ring
-    for block in range((pebble_count + BLOCK - 1) // BLOCK):
-        max_displacement = 0.0
-        for p in range(block * BLOCK, ti.min(pebble_count, (block + 1) * BLOCK)):
-            q = ball_count + p
-            r = p // pebbles_per_ring
-            x = ring_position[r] + pebble_offset[p]
-            position[q] = x
-            velocity[q] = ring_velocity[r]
-            max_displacement = ti.max(max_displacement, (x - reference_position[q]).norm_sqr())
-        ti.atomic_max(motion[0], ti.sqrt(max_displacement))
+    max_displacement_sq = 0.0
+    for p in range(pebble_count):
+        q = ball_count + p
+        r = p // pebbles_per_ring
+        x = ring_position[r] + pebble_offset[p]
+        position[q] = x
+        velocity[q] = ring_velocity[r]
+        ti.atomic_max(max_displacement_sq, (x - reference_position[q]).norm_sqr())
+    motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
 
 
 @ti.kernel
@@ -150,44 +149,52 @@ def smooth_ring_step(position: V1, velocity: V1, spin: V1, radius: F1, mass: F1,
     A ball meets the band that holds its centre's height (one ring contact per
     ball, so the faces of aligned rings are never counted twice); the law is
     the ball_pebble family with the face as a flat piece (Rbar = r_ball).
-    Reactions are summed per block of balls, then per ring in block order
-    (deterministic), and drive the rings as in advance_rings.
+    Reactions are summed per (block of balls, ring), then per ring in block
+    order (deterministic), and drive the rings as in advance_rings.
     """
-    for block in range((ball_count + BLOCK - 1) // BLOCK):
-        for r in range(ring_count):
-            block_force[block, r] = vec3(0.0)
+    for i in range(ball_count):
+        x = position[i]
+        ri = radius[i]
+        k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(x[2] / ring_height), ti.i32)))
+        if contact_ring[i] != k:  # moved to another ring: a new contact surface
+            contact_ring[i] = k
+            contact_shear[i] = vec3(0.0)
+            contact_roll[i] = vec3(0.0)
+            contact_active[i] = 0
+            contact_force[i] = vec3(0.0)
+        planar = vec3(x[0] - ring_position[k][0], x[1] - ring_position[k][1], 0.0)
+        rho = planar.norm()
+        overlap = ri + rho - inner_radius
+        if overlap > 0.0 and rho > 0.0:
+            outward = planar / rho
+            normal = -outward  # piece 1 the ring face, piece 2 the ball
+            c = laws.rrlinear_constants(family_params, family, -1.0, ri, ring_mass[k], mass[i])
+            arm = (ri - 0.5 * overlap) * outward
+            rel_velocity = velocity[i] + spin[i].cross(arm) - ring_velocity[k]
+            res = laws.rrlinear(c, overlap, normal, rel_velocity, spin[i], 0.5 * spin[i], contact_shear[i],
+                                contact_roll[i], contact_active[i], dt)
+            contact_shear[i] = res.shear_spring
+            contact_roll[i] = res.roll_moment
+            contact_active[i] = 1
+            contact_force[i] = res.force
+            ball_force[i] += res.force
+            ball_torque[i] += arm.cross(res.force) + res.moment
+        elif contact_active[i] == 1:
+            contact_shear[i] = vec3(0.0)
+            contact_roll[i] = vec3(0.0)
+            contact_active[i] = 0
+            contact_force[i] = vec3(0.0)
+    # Reactions: partial sums per (block of balls, ring), then per ring in
+    # block order, so the result does not depend on thread scheduling.
+    block_count = (ball_count + BLOCK - 1) // BLOCK
+    for pair in range(block_count * ring_count):
+        block = pair // ring_count
+        r = pair % ring_count
+        partial = vec3(0.0)
         for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
-            x = position[i]
-            ri = radius[i]
-            k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(x[2] / ring_height), ti.i32)))
-            if contact_ring[i] != k:  # moved to another ring: a new contact surface
-                contact_ring[i] = k
-                contact_shear[i] = vec3(0.0)
-                contact_roll[i] = vec3(0.0)
-                contact_active[i] = 0
-            planar = vec3(x[0] - ring_position[k][0], x[1] - ring_position[k][1], 0.0)
-            rho = planar.norm()
-            overlap = ri + rho - inner_radius
-            if overlap > 0.0 and rho > 0.0:
-                outward = planar / rho
-                normal = -outward  # piece 1 the ring face, piece 2 the ball
-                c = laws.rrlinear_constants(family_params, family, -1.0, ri, ring_mass[k], mass[i])
-                arm = (ri - 0.5 * overlap) * outward
-                rel_velocity = velocity[i] + spin[i].cross(arm) - ring_velocity[k]
-                res = laws.rrlinear(c, overlap, normal, rel_velocity, spin[i], 0.5 * spin[i], contact_shear[i],
-                                    contact_roll[i], contact_active[i], dt)
-                contact_shear[i] = res.shear_spring
-                contact_roll[i] = res.roll_moment
-                contact_active[i] = 1
-                contact_force[i] = res.force
-                ball_force[i] += res.force
-                ball_torque[i] += arm.cross(res.force) + res.moment
-                block_force[block, k] -= res.force
-            elif contact_active[i] == 1:
-                contact_shear[i] = vec3(0.0)
-                contact_roll[i] = vec3(0.0)
-                contact_active[i] = 0
-                contact_force[i] = vec3(0.0)
+            if contact_ring[i] == r:
+                partial -= contact_force[i]
+        block_force[block, r] = partial
     for r in range(ring_count):
         force = vec3(0.0)
         for block in range((ball_count + BLOCK - 1) // BLOCK):

@@ -16,7 +16,7 @@ import taichi as ti
 from .neighbors import F1, I1, I2, V1, V2
 
 vec3 = ti.math.vec3
-BLOCK = 64  # balls per reduction block
+BLOCK = 64  # balls per block of a deterministic partial sum
 
 
 @ti.func
@@ -42,29 +42,29 @@ def gather_and_integrate(position: V1, velocity: V1, spin: V1, mass: F1, inertia
     Facets translate with their control velocity in the same launch.
     """
     slots = partner_force.shape[1]
-    # Blocks of balls keep the max-reductions to one atomic per block.
-    for block in range((ball_count + BLOCK - 1) // BLOCK):
-        max_displacement = 0.0
-        max_speed = 0.0
-        for j in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
-            force = ball_force[j]
-            torque = ball_torque[j]
-            for m in range(reverse_count[j]):
-                s = reverse_slot[j, m]
-                force += partner_force[s // slots, s % slots]
-                torque += partner_torque[s // slots, s % slots]
-            force += mass[j] * gravity
-            net_force[j] = force
-            v = velocity[j] + damped(force, velocity[j], alpha) / mass[j] * dt
-            w = spin[j] + damped(torque, spin[j], alpha) / inertia[j] * dt
-            x = position[j] + v * dt
-            velocity[j] = v
-            spin[j] = w
-            position[j] = x
-            max_displacement = ti.max(max_displacement, (x - reference_position[j]).norm_sqr())
-            max_speed = ti.max(max_speed, v.norm_sqr())
-        ti.atomic_max(motion[0], ti.sqrt(max_displacement))
-        ti.atomic_max(motion[1], ti.sqrt(max_speed))
+    # Kernel-scope maxima: Taichi keeps a thread-local copy per worker (no
+    # contended atomics), and a max does not depend on order.
+    max_displacement_sq = 0.0
+    max_speed_sq = 0.0
+    for j in range(ball_count):
+        force = ball_force[j]
+        torque = ball_torque[j]
+        for m in range(reverse_count[j]):
+            s = reverse_slot[j, m]
+            force += partner_force[s // slots, s % slots]
+            torque += partner_torque[s // slots, s % slots]
+        force += mass[j] * gravity
+        net_force[j] = force
+        v = velocity[j] + damped(force, velocity[j], alpha) / mass[j] * dt
+        w = spin[j] + damped(torque, spin[j], alpha) / inertia[j] * dt
+        x = position[j] + v * dt
+        velocity[j] = v
+        spin[j] = w
+        position[j] = x
+        ti.atomic_max(max_displacement_sq, (x - reference_position[j]).norm_sqr())
+        ti.atomic_max(max_speed_sq, v.norm_sqr())
+    motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
+    motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
     for f in range(facet_count):
         facet_point[f] += facet_velocity[f] * dt
 

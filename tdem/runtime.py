@@ -14,8 +14,11 @@ ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")
 _active_arch: str | None = None
 
 
-def init(arch: str = "cpu") -> str:
-    """Initialise Taichi once; return the arch name in use."""
+def init(arch: str = "cpu", *, threads: int | None = None) -> str:
+    """Initialise Taichi once; return the arch name in use.
+
+    threads: CPU worker threads (default: all cores).
+    """
     global _active_arch
     if arch not in ARCHES:
         raise ValueError(f"arch must be one of {ARCHES}, got {arch!r}")
@@ -26,8 +29,9 @@ def init(arch: str = "cpu") -> str:
     ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "vulkan": ti.vulkan, "metal": ti.metal}[arch]
     # f64 throughout: DEM overlaps are ~1e-6 of positions, and bitwise
     # determinism is easier to reason about without mixed precision.
+    options = {"cpu_max_num_threads": threads} if threads else {}
     ti.init(arch=ti_arch, default_fp=ti.f64, default_ip=ti.i32, random_seed=0,
-            log_level=ti.WARN, offline_cache=True)
+            log_level=ti.WARN, offline_cache=True, **options)
     _active_arch = arch
     return arch
 

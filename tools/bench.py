@@ -57,6 +57,7 @@ def main() -> None:
     parser.add_argument("--settle", type=int, default=3000, help="settling steps before timing")
     parser.add_argument("--arch", default="cpu")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     args = parser.parse_args()
 
     from tdem import config, generate, runtime
@@ -64,7 +65,7 @@ def main() -> None:
     from tdem.simulation import Simulation
     from tdem.state import Control, State
 
-    runtime.init(args.arch)
+    runtime.init(args.arch, threads=args.threads)
     import taichi as ti
 
     rng = np.random.default_rng(args.seed)
