@@ -283,3 +283,24 @@ def test_circle_path_moves_the_bottom_cap_along_the_circle(small_run):
     # far below 2 % of the amplitude.
     assert np.linalg.norm(displacement - expected) < 0.02 * amplitude * height
     assert abs(displacement[2]) == 0.0
+
+
+def test_specimen_runs_are_bitwise_repeatable():
+    """Same config and seed: identical state arrays and series, generation to shear."""
+    text = (SMALL.replace("diameter = 0.030", "diameter = 0.014").replace("mould_height = 0.010", "mould_height = 0.005")
+            .replace("target_strain = 0.02", "target_strain = 0.004").replace("hold_steps = 1000", "hold_steps = 200"))
+    cfg = config.load_text(text)
+    results = []
+    for _ in range(2):
+        sim, spec = specimen.build_specimen(cfg)
+        log = Log()
+        stage_list = stages.build_stages(cfg)
+        run = stages.Run(sim=sim, sinks=[log], stage_names=tuple(s.name for s in stage_list), config=cfg,
+                         specimen=spec)
+        stages.run_stages(run, stage_list)
+        results.append((sim.state.to_arrays(), [r["cap_stress"] for r in log.rows]))
+    (first, stress_a), (second, stress_b) = results
+    assert stress_a == stress_b
+    assert first.keys() == second.keys()
+    for name in first:
+        assert first[name].tobytes() == second[name].tobytes(), name
