@@ -408,6 +408,10 @@ def _check_whole(config: Config, problems: list[str]) -> None:
         ring = config.ring
         if ring.pebble_radius and ring.pebble_radius < 0.5 * ring.height:
             problems.append("ring.pebble_radius: must be >= half the ring height, or rows leave gaps")
+        pebble_radius = ring.pebble_radius or 0.5 * ring.height
+        if ring.pebble_spacing > 2.0 * pebble_radius:
+            problems.append(f"ring.pebble_spacing: must be <= 2 x pebble radius ({2 * pebble_radius:g} m) "
+                            f"so neighbouring pebbles touch, got {ring.pebble_spacing:g}")
 
 
 def _normalised(config: Config) -> Config:

@@ -195,3 +195,12 @@ def test_viz_section_checks_its_keys():
                                   "viz.resolution: must be at least 16 x 16 px, got [4, 4]"]
     ok = config.load_text(text, ("viz.rerun=save", "viz.frame_every=500"))
     assert ok.viz.rerun == "save" and ok.viz.frame_every == 500
+
+
+def test_ring_pebbles_must_leave_no_gaps():
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "configs" / "quick.toml").read_text()
+    with pytest.raises(config.ConfigError) as err:
+        config.load_text(text, ("ring.pebble_spacing=0.01", "ring.pebble_radius=0.0001"))
+    assert [p.split(":")[0] for p in err.value.problems] == ["ring.pebble_radius", "ring.pebble_spacing"]
