@@ -158,12 +158,29 @@ def test_rose_diagram_bins_folds_and_averages():
     assert np.count_nonzero(mean_force) == 3
 
 
+def test_slice_keeps_only_contacts_in_the_slab(small):
+    """slab_half_width drops contacts whose midpoint is outside |y| <= w, and only those."""
+    camera = Camera.for_specimen(0.002, 0.004, resolution=(320, 180), azimuth_deg=-90.0, elevation_deg=0.0,
+                                 orthographic=True)
+    inside = [[-0.001, 0.0, 0.001], [0.001, 0.0, 0.003]]
+    outside = [[-0.001, 0.003, 0.003], [0.001, 0.003, 0.001]]  # crosses `inside` on screen
+    args = dict(legend=False, slab_half_width=0.002)
+    both = small.render_forces(sphere_frame(np.zeros((0, 3)), 0.001, segments=[inside, outside], force=[1.0, 1.0],
+                                            specimen_radius=0.002), camera, **args)
+    alone = small.render_forces(sphere_frame(np.zeros((0, 3)), 0.001, segments=[inside, [[0, 0.01, 0], [0, 0.01, 0]]],
+                                             force=[1.0, 1.0], specimen_radius=0.002), camera, **args)
+    unsliced = small.render_forces(sphere_frame(np.zeros((0, 3)), 0.001, segments=[inside, outside], force=[1.0, 1.0],
+                                                specimen_radius=0.002), camera, legend=False)
+    np.testing.assert_array_equal(both, alone)
+    assert np.count_nonzero(np.any(unsliced != 255, axis=2)) > np.count_nonzero(np.any(both != 255, axis=2))
+
+
 def test_frame_writer_writes_due_frames_with_step_names(tmp_path):
     writer = FrameWriter(tmp_path, every=10, resolution=(160, 90))
     written = [writer.write(example_frame(n=20, seed=1, step=step)) for step in (0, 5, 10, 25)]
-    assert [len(w) for w in written] == [2, 0, 2, 2]
+    assert [len(w) for w in written] == [3, 0, 3, 3]
     names = sorted(p.name for p in (tmp_path / "frames").iterdir())
-    assert names == sorted(f"{view}_{step:09d}.png" for view in ("cutaway", "forces") for step in (0, 10, 25))
+    assert names == sorted(f"{view}_{step:09d}.png" for view in ("cutaway", "forces", "slice") for step in (0, 10, 25))
     assert iio.imread(tmp_path / "frames" / "forces_000000010.png").shape == (90, 160, 3)
 
 

@@ -19,7 +19,8 @@ import numpy as np
 from tdem import analysis
 from tdem.viz.frame import Frame
 
-VIEWS = ("cutaway", "forces")
+VIEWS = ("cutaway", "forces", "slice")
+SLICE_HALF_WIDTH = 0.002  # [m] the paper's Fig. 11 slab, y = -2 to 2 mm
 
 
 def rose_diagram(normal: np.ndarray, normal_force: np.ndarray, bin_width_deg: float = 10.0
@@ -146,7 +147,8 @@ class FrameWriter:
         out_dir: run directory; PNGs go to `out_dir/frames/`.
         every: minimum step interval between written frames.
         resolution: (width, height) [px].
-        views: any of "cutaway", "forces".
+        views: any of "cutaway", "forces", "slice" (force network of the
+            |y| <= 2 mm slab seen side-on, orthographic, as in the paper's Fig. 11).
         camera: a `Camera` with this resolution, or None to frame the specimen.
         color_by: particle colouring of the cut-away view ("displacement", "velocity", "radius").
     """
@@ -166,6 +168,7 @@ class FrameWriter:
         self.color_by = color_by
         self.paths: dict[str, list[Path]] = {view: [] for view in self.views}
         self._renderer = None
+        self._side_camera = None
         self._last_step: int | None = None
 
     def write(self, frame: Frame) -> list[Path]:
@@ -179,12 +182,20 @@ class FrameWriter:
         if self.camera is None:
             self.camera = Camera.for_specimen(frame.specimen_radius, max(frame.specimen_height, 1e-9),
                                               resolution=self.resolution)
+        if self._side_camera is None:
+            # Room for the bottom cap's travel (40 % of a specimen height each way).
+            self._side_camera = Camera.for_specimen(frame.specimen_radius + 0.4 * frame.specimen_height,
+                                                    max(frame.specimen_height, 1e-9),
+                                                    resolution=self.resolution, azimuth_deg=-90.0,
+                                                    elevation_deg=0.0, orthographic=True)
         written = []
         for view in self.views:
             if view == "cutaway":
                 image = self._renderer.render_cutaway(frame, self.camera, color_by=self.color_by)
-            else:
+            elif view == "forces":
                 image = self._renderer.render_forces(frame, self.camera)
+            else:
+                image = self._renderer.render_forces(frame, self._side_camera, slab_half_width=SLICE_HALF_WIDTH)
             path = save_png(frame_path(self.out_dir, view, frame.step), image)
             self.paths[view].append(path)
             written.append(path)

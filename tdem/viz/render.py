@@ -593,7 +593,7 @@ class Renderer:
         return image
 
     def render_forces(self, frame: Frame, camera: Camera, *, force_range: tuple[float, float] | None = None,
-                      legend: bool = True) -> np.ndarray:
+                      legend: bool = True, slab_half_width: float | None = None) -> np.ndarray:
         """The contact force network; particles are not drawn.
 
         Each ball-ball contact is a capsule between the two centres whose pixel
@@ -601,15 +601,22 @@ class Renderer:
         [0.6, 7] px; scaled with the image height but never below 0.5 px) and
         whose colour follows the "force" map over `force_range` [N] (default 0
         to the largest force). Rings and caps are drawn as thin grey outlines.
+        `slab_half_width` [m] keeps only contacts whose midpoint lies within
+        |y| <= it (the paper's Fig. 11 slice, y = -2 to 2 mm); the colour range
+        still spans every contact so slices of a run compare.
         Returns (height, width, 3) uint8.
         """
         force = frame.contact_force
         lo, hi = force_range if force_range is not None else (0.0, float(np.max(force, initial=0.0)))
+        segments = frame.contact_segments
+        if slab_half_width is not None:
+            keep = np.abs(segments[:, :, 1].mean(axis=1)) <= slab_half_width
+            segments, force = segments[keep], force[keep]
         mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
         # Never below half a pixel, so that weak contacts stay visible in small images.
         half_width = np.maximum(np.clip(1.2 * force / mean, 0.6, 7.0) * self.line_scale, 0.5)
         outline, outline_width, outline_colour = self._outline_segments(frame, lambda p: np.ones(len(p), bool))
-        image = self.render(camera, segments=np.concatenate([frame.contact_segments, outline]),
+        image = self.render(camera, segments=np.concatenate([segments, outline]),
                             segment_half_width_px=np.concatenate([half_width, outline_width]),
                             segment_color=np.concatenate([colormap(force, lo, hi, name="force"), outline_colour]))
         if legend:
