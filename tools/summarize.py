@@ -18,7 +18,8 @@ def main() -> None:
     parser.add_argument("run_dir")
     parser.add_argument("--at", type=float, nargs="+", default=[0.05, 0.15, 0.20, 0.40])
     args = parser.parse_args()
-    with h5py.File(Path(args.run_dir) / "results.h5") as f:
+    # locking=False: the file of a run still in progress can be read too.
+    with h5py.File(Path(args.run_dir) / "results.h5", "r", locking=False) as f:
         s = f["series"]
         names = [str(n) for n in s.attrs["stage_names"]]
         stage = s["stage"][:]

@@ -122,7 +122,7 @@ def iter_snapshot_frames(results_path: str | Path) -> Iterator[Frame]:
     """Yield the `Frame` of every snapshot in `results_path`, in step order."""
     import h5py
 
-    with h5py.File(results_path, "r") as h5:
+    with h5py.File(results_path, "r", locking=False) as h5:
         for step in snapshot_steps(h5):
             yield frame_from_snapshot(h5, step)
 
@@ -260,7 +260,7 @@ def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution:
 
     run_dir = Path(run_dir)
     results = run_dir / "results.h5"
-    with h5py.File(results, "r") as h5:
+    with h5py.File(results, "r", locking=False)  # a running job can be rendered too as h5:
         steps = snapshot_steps(h5)
         if not steps:
             raise ValueError(f"{results} has no /snapshots")
