@@ -260,7 +260,7 @@ def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution:
 
     run_dir = Path(run_dir)
     results = run_dir / "results.h5"
-    with h5py.File(results, "r", locking=False)  # a running job can be rendered too as h5:
+    with h5py.File(results, "r", locking=False) as h5:  # a running job can be rendered too
         steps = snapshot_steps(h5)
         if not steps:
             raise ValueError(f"{results} has no /snapshots")
