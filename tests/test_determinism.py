@@ -96,6 +96,21 @@ def test_restore_mid_run_exports_identical_arrays(reference_run):
     assert_same_arrays(sim.state.to_arrays(), reference_run["end"])
 
 
+def test_checkpoint_file_round_trip_continues_bit_for_bit(reference_run, tmp_path):
+    """io.save_checkpoint / load_checkpoint carry the state (and its config) exactly through a file."""
+    from tdem import io
+
+    path = tmp_path / "state.h5"
+    io.save_checkpoint(path, reference_run["middle"], config_text=reference_run["text"])
+    arrays, text = io.load_checkpoint(path)
+    assert text == reference_run["text"]
+    assert_same_arrays(arrays, reference_run["middle"])
+    _, sim = scenes.build(text)
+    sim.restore(arrays)
+    sim.step(HALF)
+    assert_same_arrays(sim.state.to_arrays(), reference_run["end"])
+
+
 def test_cli_runs_are_identical(tmp_path):
     text = box_scene_toml(n=40, seed=5, steps=300, record_every=50)
     cfg = tmp_path / "case.toml"
