@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .config import ConfigError, load, load_text
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_CONFIG = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_CONFIG, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def default_config_text() -> str:
@@ -91,6 +91,10 @@ def _run(args: argparse.Namespace) -> int:
         print(f"tdem: run failed: {err}", file=sys.stderr)
         print(f"tdem: results up to the failure are in {out / 'results.h5'}", file=sys.stderr)
         return EXIT_FAILED
+    except KeyboardInterrupt:
+        print(f"\ntdem: interrupted in stage {names[run.stage_index]!r} at step {sim.state.step}; "
+              f"results so far are in {out / 'results.h5'}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         for sink in sinks:
             sink.close()
