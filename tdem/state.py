@@ -46,6 +46,8 @@ class State:
     facet_shear, facet_roll, facet_force: (B, F) vec3 f64; facet_active: (B, F) i32.
     ring_position, ring_velocity, ring_force: (R,) vec3 f64 ring centre [m],
     velocity [m/s] and the balls' resultant load on it [N].
+    ring_contact, ring_shear, ring_roll, ring_active, ring_contact_force: (B,) smooth
+    rings only: each ball's ring, its contact history and the force on the ball.
     motion: (2,) f64 max displacement since rebuild, max speed since last check.
     step: steps taken; steps_to_check: steps until the next rebuild check.
     """
