@@ -51,7 +51,7 @@ class SeriesSink:
         self.writer = writer
         self.recorder = recorder
         self.snapshot_every = snapshot_every
-        self._last_snapshot = -1
+        self._last_snapshot = 0
 
     def record(self, run, stage_index: int) -> None:
         self.recorder.update(run)
@@ -61,7 +61,9 @@ class SeriesSink:
         row["measure_stress"] = m.measure_stress
         self.writer.append_series(row)
         step = run.sim.state.step
-        if self.snapshot_every and step % self.snapshot_every == 0:
+        # Records fall on stage-relative multiples of record_every, so test for a
+        # crossing of the next multiple of snapshot_every rather than equality.
+        if self.snapshot_every and step // self.snapshot_every > self._last_snapshot // self.snapshot_every:
             self._snapshot(run, stage_index)
 
     def stage_end(self, run, stage_index: int) -> None:

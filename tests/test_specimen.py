@@ -181,7 +181,7 @@ def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
         code = cli.main(["run", "--out", str(out), "--set", "stages.3.target_strain=0.01",
                          "--set", "specimen.diameter=0.024", "--set", "specimen.mould_height=0.008",
                          "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy", "--log-every", "3000",
-                         "--frame-every", "6000"])
+                         "--frame-every", "6000", "--set", "output.snapshot_every=3000"])
     assert code == 0
     assert time.perf_counter() - start < 300  # the dead viewer did not stall the run
     assert (out / "tdem.rrd").stat().st_size > 0
@@ -206,7 +206,12 @@ def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
         assert 0.3 < series["porosity"][-1] < 0.5
         assert series["shear_strain"][-1] >= 0.01
         assert np.all(np.diff(series["step"][:]) > 0)
-        assert len(f["snapshots"]) >= 4  # one per stage end
+        # One per stage end, and one at the first record past each multiple of 3000
+        # (records come every 1000 steps in every stage of the quick case).
+        snapshot_steps = sorted(int(k) for k in f["snapshots"])
+        for multiple in range(3000, int(series["step"][-1]) + 1, 3000):
+            assert any(multiple <= s < multiple + 1000 for s in snapshot_steps), (multiple, snapshot_steps)
+        assert len(snapshot_steps) >= 4
 
 
 def test_smooth_rings_confine_and_consolidate():
