@@ -149,6 +149,15 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
     stress = np.array([r.stress for r in results])
     strain_rate = np.mean([r.strain_rate for r in results], axis=0)
     mean_stress = stress.mean(axis=0)
+    principal = analysis.principal_stresses(mean_stress).values
+    normal_force = np.abs(np.einsum("ij,ij->i", snap.contact_force, snap.contact_normal))
+    rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=direction_rad)
+    xi_boundary = float("nan")
+    if previous is not None and previous.step < snap.step:
+        d_shear = (bottom - previous.facet_point[cap_bottom])[:2]
+        d_height = height - float(previous.facet_point[cap_top][2] - previous.facet_point[cap_bottom][2])
+        if np.any(d_shear) or d_height:
+            xi_boundary = float(analysis.xi_from_boundary(d_shear, d_height, height, direction_rad))
     values = {
         "time": snap.time, "step": snap.step,
         "shear_strain": gamma, "shear_strain_x": float(displacement[0] / height),
@@ -162,5 +171,10 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
         "coordination_number": float(np.mean([r.coordination_number for r in results])),
         "psi_deg": float(analysis.psi_deg(mean_stress, direction_rad)),
         "xi_deg": float(analysis.xi_deg(strain_rate, direction_rad)) if np.any(strain_rate) else float("nan"),
+        # Beyond the contract: principal stresses (paper Fig. 14), xi from the
+        # caps alone, and the orientation of the mean contact force (Fig. 12).
+        "sigma_1": float(principal[0]), "sigma_2": float(principal[1]), "sigma_3": float(principal[2]),
+        "xi_boundary_deg": xi_boundary,
+        "force_orientation_deg": analysis.rose_principal_deg(rose),
     }
     return SpecimenMeasurement(values=values, measure_stress=stress)

@@ -212,6 +212,13 @@ def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
         for multiple in range(3000, int(series["step"][-1]) + 1, 3000):
             assert any(multiple <= s < multiple + 1000 for s in snapshot_steps), (multiple, snapshot_steps)
         assert len(snapshot_steps) >= 4
+        # Extras: principal stresses ordered; after K0 consolidation the mean
+        # contact force points near the vertical (rose convention, 90 deg).
+        s1, s2, s3 = (series[n][:] for n in ("sigma_1", "sigma_2", "sigma_3"))
+        assert np.all((s1 >= s2) & (s2 >= s3))
+        consolidated = np.flatnonzero(stage == 2)[-1]
+        assert 60.0 < series["force_orientation_deg"][consolidated] < 120.0
+        assert np.isfinite(series["xi_boundary_deg"][shear]).all()
 
 
 def test_smooth_rings_confine_and_consolidate():
