@@ -117,14 +117,24 @@ def advance_rings(position: V1, velocity: V1, partner_force: V2, reverse_count: 
 
 
 @ti.kernel
-def facet_contact_stiffness(facet_active: I2, radius: F1, ball_count: ti.i32, facet: ti.i32, emod: ti.f64) -> ti.f64:
-    """Summed normal stiffness of the active contacts on one facet, pi E r each [N/m]."""
-    total = 0.0
+def cap_state(facet_force: V2, facet_active: I2, radius: F1, ball_count: ti.i32, cap: ti.i32,
+              other_cap: ti.i32, emod: ti.f64, facet_point: V1, out: F1):
+    """What the servo needs in one launch and one read-back.
+
+    out[0] <- z force of the balls on facet `cap` [N]; out[1] <- the summed
+    normal stiffness of its active contacts, pi E r each [N/m]; out[2] <- the
+    z distance from `other_cap` to `cap` [m]. Summed in ball order (deterministic).
+    """
+    load = 0.0
+    stiffness = 0.0
     ti.loop_config(serialize=True)
     for i in range(ball_count):
-        if facet_active[i, facet] == 1:
-            total += math.pi * emod * radius[i]
-    return total
+        if facet_active[i, cap] == 1:
+            load -= facet_force[i, cap][2]
+            stiffness += math.pi * emod * radius[i]
+    out[0] = load
+    out[1] = stiffness
+    out[2] = facet_point[cap][2] - facet_point[other_cap][2]
 
 
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,

@@ -60,6 +60,7 @@ class Run:
     stage_start_position: np.ndarray | None = None
     stage_seconds: list = field(default_factory=list)
     stage_steps: list = field(default_factory=list)
+    servo_buffer: object = None  # (3,) f64 device array cap_state writes into
 
 
 class Stage:
@@ -116,6 +117,10 @@ def run_stages(run: Run, stages: list) -> None:
     """Run each stage to completion, recording every stage.record_every steps."""
     sim = run.sim
     run.stages = stages
+    if run.servo_buffer is None:
+        import taichi as ti
+
+        run.servo_buffer = ti.ndarray(ti.f64, shape=3)
     for index, stage in enumerate(stages):
         run.stage_index = index
         wall_start = time.perf_counter()
@@ -179,14 +184,13 @@ def _record(run: Run, stage_index: int) -> None:
 
 
 def cap_state(run: Run) -> tuple[float, float, float]:
-    """(vertical stress [Pa], height [m], summed top-cap contact stiffness [N/m])."""
+    """(vertical stress on the top cap [Pa], height [m], summed top-cap contact stiffness [N/m])."""
     sim = run.sim
-    load = sim.facet_loads()
-    points = sim.state.facet_point.to_numpy()
     emod = float(sim.model.family_params[BALL_FACET, laws.EMOD])
-    stiffness = boundaries.facet_contact_stiffness(sim.state.facet_active, sim.model.d_radius,
-                                                   sim.model.ball_count, CAP_TOP, emod)
-    return float(load[CAP_TOP][2] / run.specimen.area), float(points[CAP_TOP][2] - points[CAP_BOTTOM][2]), stiffness
+    boundaries.cap_state(sim.state.facet_force, sim.state.facet_active, sim.model.d_radius, sim.model.ball_count,
+                         CAP_TOP, CAP_BOTTOM, emod, sim.state.facet_point, run.servo_buffer)
+    load, stiffness, height = run.servo_buffer.to_numpy()
+    return float(load / run.specimen.area), float(height), float(stiffness)
 
 
 class Servo:
