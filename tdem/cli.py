@@ -1,7 +1,8 @@
 """Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem render RUN_DIR``.
 
 Exit codes (design.md output contract): 0 success, 2 bad config (the message
-names the key), 1 a run that failed (the message names stage, step and cause).
+names the key), 1 a run that failed (the message names stage, step and cause),
+130 interrupted (Ctrl-C; results so far are kept).
 """
 
 from __future__ import annotations
@@ -70,7 +71,12 @@ def _run(args: argparse.Namespace) -> int:
     writer = io.ResultsWriter(out / "results.h5", config_text=config.source_text, arch=arch, stage_names=names)
     sinks: list = [sink_types.ProgressSink()]
     if config.specimen is not None:
-        sim, spec = specimen.build_specimen(config)
+        try:
+            sim, spec = specimen.build_specimen(config)
+        except ValueError as err:  # e.g. more balls than the mould can hold
+            print(f"tdem: invalid config:\n  specimen: {err}", file=sys.stderr)
+            writer.close()
+            return EXIT_BAD_CONFIG
         recorder = sink_types.Recorder()
         sinks.append(sink_types.SeriesSink(writer, recorder, config.output.snapshot_every))
         sinks += _viz_sinks(config, args, out, spec, recorder)

@@ -405,6 +405,8 @@ def _check_whole(config: Config, problems: list[str]) -> None:
         grading = config.specimen.grading
         if len(grading.sieve_size) != len(grading.percent_passing):
             problems.append("specimen.grading.percent_passing: needs one value per sieve_size")
+        else:
+            _check_grading(config.specimen, problems)
         ring = config.ring
         if ring.pebble_radius and ring.pebble_radius < 0.5 * ring.height:
             problems.append("ring.pebble_radius: must be >= half the ring height, or rows leave gaps")
@@ -412,6 +414,23 @@ def _check_whole(config: Config, problems: list[str]) -> None:
         if ring.pebble_spacing > 2.0 * pebble_radius:
             problems.append(f"ring.pebble_spacing: must be <= 2 x pebble radius ({2 * pebble_radius:g} m) "
                             f"so neighbouring pebbles touch, got {ring.pebble_spacing:g}")
+
+
+def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
+    """The sieve curve must be valid and the balls must fit the mould."""
+    from . import grading  # pure numpy
+
+    try:
+        curve = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
+    except ValueError as err:
+        problems.append(f"specimen.grading: {err}")
+        return
+    if spec.particle_count:
+        mould = 3.141592653589793 * (0.5 * spec.diameter) ** 2 * spec.mould_height
+        solid_fraction = spec.particle_count * grading.mean_particle_volume(curve) / mould
+        if solid_fraction > 0.64:  # random close packing
+            problems.append(f"specimen.particle_count: {spec.particle_count} balls of this grading fill "
+                            f"{solid_fraction:.2f} of the mould; at most 0.64 (close packing) can fit")
 
 
 def _normalised(config: Config) -> Config:

@@ -204,3 +204,16 @@ def test_ring_pebbles_must_leave_no_gaps():
     with pytest.raises(config.ConfigError) as err:
         config.load_text(text, ("ring.pebble_spacing=0.01", "ring.pebble_radius=0.0001"))
     assert [p.split(":")[0] for p in err.value.problems] == ["ring.pebble_radius", "ring.pebble_spacing"]
+
+
+def test_specimen_grading_and_count_are_checked_before_running():
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "configs" / "quick.toml").read_text()
+    with pytest.raises(config.ConfigError) as err:
+        config.load_text(text, ("specimen.grading.percent_passing=[0, 50, 40, 80, 100]",))
+    assert err.value.problems[0].startswith("specimen.grading: ") and "non-decreasing" in err.value.problems[0]
+    with pytest.raises(config.ConfigError) as err:
+        config.load_text(text, ("specimen.particle_count=900000",))
+    assert err.value.problems[0].startswith("specimen.particle_count: 900000 balls")
+    assert cli.main(["run", "--out", "/nonexistent/never", "--set", "specimen.particle_count=900000"]) == 2
