@@ -82,6 +82,16 @@ def ring_stack(inner_radius: float, cover_height: float, *, height: float, thick
     )
 
 
+@ti.func
+def ring_velocity_step(force: vec3, velocity: vec3, mass: ti.f64, free: ti.i32, alpha: ti.f64, dt: ti.f64) -> vec3:
+    """Next ring velocity: x-y only, locally damped like a ball; zero while the rings are held."""
+    v = vec3(0.0)
+    if free == 1:
+        v = velocity + damped(vec3(force[0], force[1], 0.0), velocity, alpha) / mass * dt
+        v[2] = 0.0
+    return v
+
+
 @ti.kernel
 def advance_rings(position: V1, velocity: V1, partner_force: V2, reverse_count: I1, reverse_slot: I2,
                   ball_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32, pebble_offset: V1,
@@ -97,11 +107,7 @@ def advance_rings(position: V1, velocity: V1, partner_force: V2, reverse_count: 
                 s = reverse_slot[q, m]
                 force += partner_force[s // slots, s % slots]
         ring_force[r] = force
-        v = vec3(0.0)
-        if rings_free == 1:
-            planar = vec3(force[0], force[1], 0.0)
-            v = ring_velocity[r] + damped(planar, ring_velocity[r], alpha) / ring_mass[r] * dt
-            v[2] = 0.0
+        v = ring_velocity_step(force, ring_velocity[r], ring_mass[r], rings_free, alpha, dt)
         ring_velocity[r] = v
         ring_position[r] += v * dt
     pebble_count = ring_count * pebbles_per_ring
@@ -210,9 +216,6 @@ def smooth_ring_step(position: V1, velocity: V1, spin: V1, radius: F1, mass: F1,
         for block in range((ball_count + BLOCK - 1) // BLOCK):
             force += block_force[block, r]
         ring_force[r] = force
-        v = vec3(0.0)
-        if rings_free == 1:
-            v = ring_velocity[r] + damped(vec3(force[0], force[1], 0.0), ring_velocity[r], alpha) / ring_mass[r] * dt
-            v[2] = 0.0
+        v = ring_velocity_step(force, ring_velocity[r], ring_mass[r], rings_free, alpha, dt)
         ring_velocity[r] = v
         ring_position[r] += v * dt
