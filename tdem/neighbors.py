@@ -205,13 +205,12 @@ class NeighborSearch:
     def _layout(self, position: ti.Ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         bounding_box(position, self.particle_count, self._box)
         box = self._box.to_numpy()
+        if not np.all(np.isfinite(box)):
+            raise FloatingPointError("particle positions are not finite")
         extent = np.maximum(box[3:] - box[:3], 0.0)
         cell_size = max(self.min_cell, float(extent.max()) / (MAX_CELLS_PER_AXIS - 1))
         dims = np.maximum(np.floor(extent / cell_size).astype(np.int64) + 1, 1)
-        origin = box[:3]
-        if not np.all(np.isfinite(box)):
-            raise FloatingPointError("particle positions are not finite")
-        return origin, cell_size, dims
+        return box[:3], cell_size, dims
 
     def rebuild(self, position: ti.Ndarray, radius: ti.Ndarray, ball_count: int,
                 old: ContactSlots, reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:

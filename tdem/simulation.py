@@ -62,37 +62,50 @@ class Simulation:
 
     def step(self, count: int = 1) -> None:
         """Advance ``count`` steps."""
-        s, m, c = self.state, self.model, self.control
+        s = self.state
         for _ in range(count):
             if s.steps_to_check <= 0 or s.needs_rebuild:
                 self._check_neighbors()
-            slots = s.slots
-            contacts.compute_contacts(
-                s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_body, m.d_family_params,
-                m.ball_count, slots.count, slots.partner, slots.shear, slots.roll, slots.active,
-                slots.force, slots.torque, m.facet_count, s.facet_point, m.d_facet_normal,
-                c.d_facet_velocity, s.facet_shear, s.facet_roll, s.facet_active, s.facet_force,
-                s.ball_force, s.ball_torque, m.dt)
-            if m.rings is not None and m.rings.smooth:  # adds the ring faces' loads before the gather
-                boundaries.smooth_ring_step(
-                    s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_family_params, BALL_PEBBLE,
-                    m.ball_count, m.rings.count, m.rings.height, m.rings.inner_radius, s.ring_position,
-                    s.ring_velocity, m.d_ring_mass, s.ring_force, s.ring_contact, s.ring_shear, s.ring_roll,
-                    s.ring_active, s.ring_contact_force, s.ball_force, s.ball_torque, s.ring_block_force,
-                    int(c.rings_free), m.local_damping, m.dt)
-            integrate.gather_and_integrate(
-                s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
-                s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
-                c.gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
-                m.facet_count, s.facet_point, c.d_facet_velocity)
-            if m.rings is not None and not m.rings.smooth:
-                boundaries.advance_rings(
-                    s.position, s.velocity, slots.force, s.reverse.count, s.reverse.slot, m.ball_count,
-                    m.rings.count, len(m.rings.pebble_ring) // m.rings.count, m.d_pebble_offset,
-                    s.ring_position, s.ring_velocity, m.d_ring_mass, s.ring_force, int(c.rings_free),
-                    m.local_damping, m.dt, s.reference_position, s.motion)
+            self.launch_contacts()
+            self.launch_integration()
             s.steps_to_check -= 1
             s.step += 1
+
+    # Thin launchers: unpack model, state and control into each kernel's arguments.
+
+    def launch_contacts(self) -> None:
+        """Ball-ball, ball-pebble, ball-facet (and smooth-ring) loads of this step."""
+        s, m, c = self.state, self.model, self.control
+        slots = s.slots
+        contacts.compute_contacts(
+            s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_body, m.d_family_params,
+            m.ball_count, slots.count, slots.partner, slots.shear, slots.roll, slots.active,
+            slots.force, slots.torque, m.facet_count, s.facet_point, m.d_facet_normal,
+            c.d_facet_velocity, s.facet_shear, s.facet_roll, s.facet_active, s.facet_force,
+            s.ball_force, s.ball_torque, m.dt)
+        if m.rings is not None and m.rings.smooth:  # adds the ring faces' loads before the gather
+            boundaries.smooth_ring_step(
+                s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_family_params, BALL_PEBBLE,
+                m.ball_count, m.rings.count, m.rings.height, m.rings.inner_radius, s.ring_position,
+                s.ring_velocity, m.d_ring_mass, s.ring_force, s.ring_contact, s.ring_shear, s.ring_roll,
+                s.ring_active, s.ring_contact_force, s.ball_force, s.ball_torque, s.ring_block_force,
+                int(c.rings_free), m.local_damping, m.dt)
+
+    def launch_integration(self) -> None:
+        """Gather loads per ball, integrate balls and facets, then move pebble rings."""
+        s, m, c = self.state, self.model, self.control
+        slots = s.slots
+        integrate.gather_and_integrate(
+            s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
+            s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
+            c.gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
+            m.facet_count, s.facet_point, c.d_facet_velocity)
+        if m.rings is not None and not m.rings.smooth:
+            boundaries.advance_rings(
+                s.position, s.velocity, slots.force, s.reverse.count, s.reverse.slot, m.ball_count,
+                m.rings.count, len(m.rings.pebble_ring) // m.rings.count, m.d_pebble_offset,
+                s.ring_position, s.ring_velocity, m.d_ring_mass, s.ring_force, int(c.rings_free),
+                m.local_damping, m.dt, s.reference_position, s.motion)
 
     def scale_ball_radii(self, factor: float) -> None:
         """Grow (or shrink) every ball by ``factor`` and zero velocities (radius expansion)."""

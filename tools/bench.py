@@ -13,7 +13,7 @@ resistance, facets, integration). Prints where the time goes; the last line is
 from __future__ import annotations
 
 import argparse
-import math
+import os
 import platform
 import time
 import tomllib
@@ -107,9 +107,6 @@ def main() -> None:
     rebuilds = sim.search.rebuild_count - rebuilds0
 
     # Per-kernel cost, timed one launch at a time (includes launch overhead).
-    from tdem import contacts, integrate
-    s, m, c = sim.state, sim.model, sim.control
-    slots = s.slots
     reps = 50
 
     def timed(fn) -> float:
@@ -120,22 +117,15 @@ def main() -> None:
         ti.sync()
         return (time.perf_counter() - start) / reps * 1e3
 
-    contact_ms = timed(lambda: contacts.compute_contacts(
-        s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_body, m.d_family_params, m.ball_count,
-        slots.count, slots.partner, slots.shear, slots.roll, slots.active, slots.force, slots.torque,
-        m.facet_count, s.facet_point, m.d_facet_normal, c.d_facet_velocity, s.facet_shear, s.facet_roll,
-        s.facet_active, s.facet_force, s.ball_force, s.ball_torque, m.dt))
-    state_copy = s.to_arrays()
-    integrate_ms = timed(lambda: integrate.gather_and_integrate(
-        s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force, s.ball_torque,
-        slots.force, slots.torque, s.reverse.count, s.reverse.slot, tuple(m.gravity), m.local_damping, m.dt,
-        s.net_force, s.reference_position, s.motion, m.facet_count, s.facet_point, c.d_facet_velocity))
+    contact_ms = timed(sim.launch_contacts)
+    state_copy = sim.state.to_arrays()
+    integrate_ms = timed(sim.launch_integration)
     rebuild_ms = timed(sim.rebuild)
     sim.restore(state_copy)
 
     step_ms = wall / args.steps * 1e3
-    print(f"machine: {platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores, arch={args.arch}")
-    print(f"balls: {n}, box {box * 1e3:.1f} mm, slots/ball {slots.slots}, contacts per particle {contacts_pp:.2f}")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}")
+    print(f"balls: {n}, box {box * 1e3:.1f} mm, slots/ball {sim.state.slots.slots}, contacts per particle {contacts_pp:.2f}")
     print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s")
     print(f"per step {step_ms:.3f} ms over {args.steps} steps, {rebuilds} rebuilds")
     print(f"  contact kernel {contact_ms:.3f} ms, gather+integrate {integrate_ms:.3f} ms, "
