@@ -12,7 +12,7 @@ import sys
 from importlib import resources
 from pathlib import Path
 
-from .config import ConfigError, load, load_text
+from .config import ConfigError, effective_toml, load, load_text
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_CONFIG, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -53,10 +53,7 @@ def _viz_sinks(config, args: argparse.Namespace, out: Path, spec, recorder) -> l
 
 def _run(args: argparse.Namespace) -> int:
     try:
-        if args.config is None:
-            config = load_text(default_config_text(), tuple(args.set))
-        else:
-            config = load(args.config, tuple(args.set))
+        config = _load_config(args)
     except ConfigError as err:
         print(f"tdem: {err}", file=sys.stderr)
         return EXIT_BAD_CONFIG
@@ -68,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     stage_list = stages.build_stages(config)
     names = tuple(s.name for s in stage_list)
-    writer = io.ResultsWriter(out / "results.h5", config_text=config.source_text, arch=arch, stage_names=names)
+    writer = io.ResultsWriter(out / "results.h5", config_text=effective_toml(config), arch=arch, stage_names=names)
     sinks: list = [sink_types.ProgressSink()]
     if config.specimen is not None:
         try:
@@ -128,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
                      help="particle colour in rerun and frames (default viz.color_by)")
     run.add_argument("--forces", choices=("all", "above_mean", "none"),
                      help="which contact forces rerun logs (default viz.forces)")
+    show = sub.add_parser("config", help="print the effective config as TOML, every key resolved")
+    show.add_argument("config", nargs="?", help="TOML config file (default: the embedded quick case)")
+    show.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a config value, as for tdem run")
     render = sub.add_parser("render", help="render PNG frames (and an animation) from a run's snapshots")
     render.add_argument("run_dir", help="a directory holding results.h5")
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view")
@@ -140,7 +141,26 @@ def main(argv: list[str] | None = None) -> int:
             print("tdem: --rerun: expected 'save', 'serve' or 'connect URL'", file=sys.stderr)
             return EXIT_BAD_CONFIG
         return _run(args)
+    if args.command == "config":
+        return _show_config(args)
     return _render(args)
+
+
+def _load_config(args: argparse.Namespace):
+    """The config of ``args.config`` (or the embedded default) with ``args.set`` applied."""
+    if args.config is None:
+        return load_text(default_config_text(), tuple(args.set))
+    return load(args.config, tuple(args.set))
+
+
+def _show_config(args: argparse.Namespace) -> int:
+    try:
+        config = _load_config(args)
+    except ConfigError as err:
+        print(f"tdem: {err}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    sys.stdout.write(effective_toml(config))
+    return EXIT_OK
 
 
 def _render(args: argparse.Namespace) -> int:

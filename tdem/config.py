@@ -311,13 +311,13 @@ def _check_scalar(tp: type, value: Any, path: str, meta: dict, problems: list[st
     return value
 
 
-def _build_value(tp: Any, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
+def _build_value(tp: Any, value: Any, path: str, meta: dict, problems: list[str], base: Any = None) -> Any:
     origin = typing.get_origin(tp)
     if origin in (Union, types.UnionType):
         inner = [a for a in typing.get_args(tp) if a is not type(None)]
-        return None if value is None else _build_value(inner[0], value, path, meta, problems)
+        return None if value is None else _build_value(inner[0], value, path, meta, problems, base)
     if dataclasses.is_dataclass(tp):
-        return build(tp, value, path, problems)
+        return build(tp, value, path, problems, base)
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list):
@@ -343,8 +343,24 @@ def _build_item(tp: Any, value: Any, path: str, meta: dict, problems: list[str])
     return _build_value(tp, value, path, meta, problems)
 
 
-def build(cls: type, raw: Any, path: str, problems: list[str]) -> Any:
-    """Build dataclass ``cls`` from a TOML table, appending problems."""
+def _field_default(f: dataclasses.Field) -> Any:
+    """A field's default value (calling its factory), or None when it has none."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def build(cls: type, raw: Any, path: str, problems: list[str], base: Any = None) -> Any:
+    """Build dataclass ``cls`` from a TOML table, appending problems.
+
+    Keys the table leaves out take their values from ``base`` (an instance of
+    ``cls``) when given, else from the class defaults. A nested table given in
+    part therefore keeps the rest of that field's own default: ``[contact.ball_pebble]``
+    with only ``emod`` keeps the ball_pebble friction of Table 1, not the
+    generic ContactFamilyConfig default.
+    """
     if not isinstance(raw, dict):
         problems.append(f"{path or '<root>'}: must be a table, got {raw!r}")
         return None
@@ -358,10 +374,14 @@ def build(cls: type, raw: Any, path: str, problems: list[str]) -> Any:
     for name, f in known.items():
         key_path = _join(path, name)
         if name not in raw:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            if base is not None:
+                values[name] = getattr(base, name)
+            elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 problems.append(f"{key_path}: required value is missing")
             continue
-        values[name] = _build_value(hints[name], raw[name], key_path, dict(f.metadata), problems)
+        inner_base = getattr(base, name) if base is not None else _field_default(f)
+        values[name] = _build_value(hints[name], raw[name], key_path, dict(f.metadata), problems,
+                                    inner_base if dataclasses.is_dataclass(inner_base) else None)
     if len(problems) > before:
         return None
     return cls(**values)
@@ -516,6 +536,22 @@ def to_toml(raw: dict, prefix: str = "") -> str:
             for item in value:
                 lines += ["", f"[[{name}]]", to_toml(item, name + ".")]
     return "\n".join(lines).strip() + "\n"
+
+
+def _as_raw(value: Any) -> Any:
+    """A config value as the TOML document that builds it (tuples as lists, None left out)."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: _as_raw(getattr(value, f.name)) for f in dataclasses.fields(value)
+                if not f.metadata.get("internal") and getattr(value, f.name) is not None
+                and getattr(value, f.name) != ()}
+    if isinstance(value, tuple):
+        return [_as_raw(v) for v in value]
+    return value
+
+
+def effective_toml(config: Config) -> str:
+    """The config with every key resolved (defaults included), as TOML that loads back to it."""
+    return to_toml(_as_raw(config))
 
 
 def load(path: str | Path, overrides: tuple[str, ...] = ()) -> Config:

@@ -52,7 +52,7 @@ emod = "stiff"
 dp_sratio = -0.2
 
 [contact.ball_pebble]
-fric = 0.1
+fric = 0.1  # a family given in part: emod comes from its own default, no problem
 
 [[balls]]
 position = [0.0, 0.0, 0.0]
@@ -77,7 +77,6 @@ EXPECTED = {
     "contact.ball_ball.dp_mode": "must be one of",
     "contact.ball_facet.emod": "must be a number",
     "contact.ball_facet.dp_sratio": "must be >= 0",
-    "contact.ball_pebble.emod": "required value is missing",
     "balls[0].radius": "must be > 0",
     "balls[1].radius": "required value is missing",
     "stages[0].steps": "must be an integer",
@@ -217,3 +216,45 @@ def test_specimen_grading_and_count_are_checked_before_running():
         config.load_text(text, ("specimen.particle_count=900000",))
     assert err.value.problems[0].startswith("specimen.particle_count: 900000 balls")
     assert cli.main(["run", "--out", "/nonexistent/never", "--set", "specimen.particle_count=900000"]) == 2
+
+
+def test_partial_family_table_keeps_that_familys_own_defaults():
+    """A family given in part (TOML or --set) takes the rest from its own Table 1 row, not generic defaults."""
+    table = config.ContactConfig()
+    for overrides in (("contact.ball_pebble.emod=4e7",), ("contact.ball_pebble.emod=5e7",)):
+        cfg = config.load_text(cli.default_config_text(), overrides)
+        pebble = cfg.contact.ball_pebble
+        assert pebble.emod == float(overrides[0].split("=")[1])
+        assert pebble.fric == table.ball_pebble.fric == 0.1
+        assert pebble.rr_fric == table.ball_pebble.rr_fric == 0.1
+        assert cfg.contact.ball_facet == table.ball_facet  # untouched families stay whole
+    # The same in TOML: a [contact.ball_facet] table with one key.
+    text = cli.default_config_text() + "\n[contact.ball_facet]\nkratio = 2.0\n"
+    facet = config.load_text(text).contact.ball_facet
+    assert (facet.kratio, facet.emod, facet.fric, facet.rr_fric) == (2.0, 4.0e7, 0.9, 0.2)
+    # The --help example works on the default case.
+    assert config.load_text(cli.default_config_text(), ("contact.ball_ball.fric=0.5",)).contact.ball_ball.fric == 0.5
+
+
+def test_effective_toml_resolves_every_key_and_loads_back_to_the_same_config():
+    import dataclasses
+    from pathlib import Path
+
+    for path in sorted(Path(__file__).resolve().parents[1].joinpath("configs").glob("*.toml")) + [None]:
+        cfg = config.load_text(cli.default_config_text()) if path is None else config.load(path)
+        text = config.effective_toml(cfg)
+        again = config.load_text(text)
+        assert dataclasses.replace(again, source_text="") == dataclasses.replace(cfg, source_text="")
+        for key in ("dt", "dp_mode", "rr_fric", "skin", "snapshot_every", "max_velocity"):
+            assert re.search(rf"^{key} = ", text, re.M), key  # defaults written out too
+    cfg = config.load_text(VALID)
+    assert config.load_text(config.effective_toml(cfg)).balls == cfg.balls
+
+
+def test_cli_config_prints_the_effective_config(capsys):
+    assert cli.main(["config", "--set", "contact.ball_pebble.emod=4e7"]) == 0
+    printed = capsys.readouterr().out
+    section = printed.split("[contact.ball_pebble]")[1].split("[")[0]
+    assert "fric = 0.1\n" in section and "rr_fric = 0.1\n" in section and "emod = 40000000.0" in section
+    assert cli.main(["config", "--set", "contact.ball_pebble.fric=-1"]) == 2
+    assert "contact.ball_pebble.fric" in capsys.readouterr().err
