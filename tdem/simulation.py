@@ -149,6 +149,36 @@ class Simulation:
         self.state.load_arrays(arrays)
         self.state.reverse = self.search.reverse_for(self.state.slots, self.state.reverse)
 
+    def export_arrays(self) -> dict[str, np.ndarray]:
+        """Everything a checkpoint needs, as exact numpy copies: the state, the radii, masses and
+        inertias generation grew, the active family table and the control the stages set."""
+        m, c = self.model, self.control
+        out = self.state.to_arrays()
+        out.update(model_radius=m.radius.copy(), model_mass=m.mass.copy(), model_inertia=m.inertia.copy(),
+                   model_family_params=m.family_params.copy(), control_facet_velocity=c.facet_velocity.copy(),
+                   control_gravity=np.array(c.gravity, np.float64),
+                   control_rings_free=np.array([int(c.rings_free)], np.int64))
+        return out
+
+    def import_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Continue exactly from ``export_arrays`` output (of a simulation of the same model shape)."""
+        m, c = self.model, self.control
+        p = m.particle_count
+        for name in ("radius", "mass", "inertia"):
+            values = np.array(arrays[f"model_{name}"], np.float64)
+            setattr(m, name, values)
+            device = getattr(m, f"d_{name}")
+            padded = np.zeros(device.shape, np.float64)
+            padded[:p] = values
+            device.from_numpy(padded)
+        self.search.min_cell = 2.0 * float(m.radius.max()) + m.skin
+        self.set_friction(arrays["model_family_params"])
+        c.facet_velocity = np.array(arrays["control_facet_velocity"], np.float64).reshape(-1, 3)
+        c.d_facet_velocity.from_numpy(np.pad(c.facet_velocity, ((0, c.d_facet_velocity.shape[0] - len(c.facet_velocity)), (0, 0))))
+        c.gravity = tuple(float(g) for g in arrays["control_gravity"])
+        c.rings_free = bool(arrays["control_rings_free"][0])
+        self.restore(arrays)
+
 
 def from_config(config: Config) -> Simulation:
     """A simulation of the config's explicitly listed balls and facets."""

@@ -144,3 +144,36 @@ def test_cli_runs_are_identical(tmp_path):
 def _balls(text):
     from tdem import config
     return [dict(position=b.position) for b in config.load_text(text).balls]
+
+
+def test_export_import_arrays_carries_radii_family_table_and_control():
+    """A checkpoint of a specimen mid-generation (grown radii, frictionless table, servo velocity) resumes exactly."""
+    import dataclasses
+
+    from tdem import config as cfg_mod, specimen, stages
+    from tdem.cli import default_config_text
+
+    cfg = cfg_mod.load_text(default_config_text(), ("specimen.particle_count=300", "specimen.diameter=0.02",
+                                                    "specimen.mould_height=0.01"))
+    cfg = dataclasses.replace(cfg, stages=cfg.stages[:1])
+
+    def build():
+        sim, spec = specimen.build_specimen(cfg)
+        return sim, stages.Run(sim=sim, sinks=[], stage_names=("generate",), config=cfg, specimen=spec)
+
+    sim, run = build()
+    stage = stages.build_stages(cfg)[0]
+    stage.setup(run)
+    sim.scale_ball_radii(1.05)
+    sim.set_friction(sim.model.family_params * 0.5)
+    sim.control.set_facet_velocity(0, np.array([0.0, 0.0, -0.01]))
+    sim.control.gravity = (0.0, 0.0, -1.0)
+    sim.step(50)
+    saved = sim.export_arrays()
+    sim.step(50)
+    expected = sim.export_arrays()
+    other, _ = build()
+    other.import_arrays(saved)
+    assert_same_arrays(valid_slots(other.export_arrays()), valid_slots(saved))
+    other.step(50)
+    assert_same_arrays(valid_slots(other.export_arrays()), valid_slots(expected))
