@@ -1,4 +1,14 @@
-"""Boundaries of the simple shear test: clump rings and the top-cap servo.
+"""Boundaries of the simple shear test: planes (the caps), clump rings, smooth rings, the servo.
+
+A boundary is a small object behind one protocol (taichi_elements' list of
+boundary functions): it owns its device arrays (``views()`` names each dynamic
+quantity for host code and checkpoints), evaluates its
+contacts with ball i inside the step kernel's ball loop (``ball_contacts``, a
+ti.func adding to the ball's force and torque, the history reset on contact
+loss done once in tdem.laws.evaluate), and reduces and moves itself after the
+balls are integrated (``advance``, a ti.func whose loops become top-level
+loops of the step kernel). Planes are always present; the ring slot holds
+one of ``RING_KINDS``, chosen at compile time by the step kernel.
 
 Rings (paper section 2): rigid clumps of pebbles, one per 1.16 mm of height,
 free to translate in x-y, fixed in z and rotation, with no ring-ring contact.
@@ -20,11 +30,13 @@ import numpy as np
 import taichi as ti
 
 from . import laws
-from .integrate import BLOCK, damped
-from .neighbors import F1, I1, I2, V1, V2
+from .laws import BALL_FACET, BALL_PEBBLE
+from .storage import F1, F2, I2, RADIUS, REF, V1, V2, V3, View, X, scalars, vectors
+from .storage import V as VEL
+from .neighbors import FORCE as SLOT_FORCE
 
 vec3 = ti.math.vec3
-F2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
+BLOCK = 64  # balls per block of a deterministic partial sum
 
 
 @dataclass(frozen=True)
@@ -82,65 +94,290 @@ def ring_stack(inner_radius: float, cover_height: float, *, height: float, thick
     )
 
 
+
+# Leading indices of the packed boundary arrays.
+SHEAR, ROLL, FORCE = range(3)  # per-contact vec3 tables (planes fv, smooth rings bv)
+POINT, NORMAL = range(2)  # planes fg
+POSITION, VELOCITY, LOAD = range(3)  # rings rv
+RING, ACTIVE = range(2)  # smooth rings bi
+
+
 @ti.func
-def ring_velocity_step(force: vec3, velocity: vec3, mass: ti.f64, free: ti.i32, alpha: ti.f64, dt: ti.f64) -> vec3:
+def damped(load: vec3, velocity: vec3, alpha: ti.f64) -> vec3:
+    """Cundall local damping applied component-wise."""
+    out = load
+    for c in ti.static(range(3)):
+        out[c] = load[c] - alpha * ti.abs(load[c]) * ti.math.sign(velocity[c])
+    return out
+
+
+@ti.func
+def ring_velocity_step(force: vec3, velocity: vec3, mass: ti.f64, free: ti.f64, alpha: ti.f64, dt: ti.f64) -> vec3:
     """Next ring velocity: x-y only, locally damped like a ball; zero while the rings are held."""
     v = vec3(0.0)
-    if free == 1:
+    if free > 0.5:
         v = velocity + damped(vec3(force[0], force[1], 0.0), velocity, alpha) / mass * dt
         v[2] = 0.0
     return v
 
 
-@ti.kernel
-def advance_rings(position: V1, velocity: V1, partner_force: V2, reverse_count: I1, reverse_slot: I2,
-                  ball_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32, pebble_offset: V1,
-                  ring_position: V1, ring_velocity: V1, ring_mass: F1, ring_force: V1, rings_free: ti.i32,
-                  alpha: ti.f64, dt: ti.f64, reference_position: V1, motion: F1):
-    """Gather pebble loads into ring resultants, move free rings in x-y, carry the pebbles along."""
-    slots = partner_force.shape[1]
-    for r in range(ring_count):
-        force = vec3(0.0)
-        for p in range(r * pebbles_per_ring, (r + 1) * pebbles_per_ring):
-            q = ball_count + p
-            for m in range(reverse_count[q]):
-                s = reverse_slot[q, m]
-                force += partner_force[s // slots, s % slots]
-        ring_force[r] = force
-        v = ring_velocity_step(force, ring_velocity[r], ring_mass[r], rings_free, alpha, dt)
-        ring_velocity[r] = v
-        ring_position[r] += v * dt
-    pebble_count = ring_count * pebbles_per_ring
-    max_displacement_sq = 0.0
-    for p in range(pebble_count):
-        q = ball_count + p
-        r = p // pebbles_per_ring
-        x = ring_position[r] + pebble_offset[p]
-        position[q] = x
-        velocity[q] = ring_velocity[r]
-        ti.atomic_max(max_displacement_sq, (x - reference_position[q]).norm_sqr())
-    motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
+class Planes:
+    """Infinite planes (the caps and any listed facets), translating with the control's velocity.
+
+    fg: (2, F) vec3 [POINT] current point [m], [NORMAL] unit normal into the domain.
+    fv: (3, B, F) vec3 [SHEAR], [ROLL] history, [FORCE] force on the ball [N];
+    fa: (B, F) i32 1 while in contact. Piece 1 is the plane, piece 2 the ball,
+    so the normal is the plane's; family BALL_FACET.
+    """
+
+    name = "facets"
+
+    def __init__(self, model, points: np.ndarray):
+        b, f = model.ball_count, model.facet_count
+        self.count = f
+        self.fg = vectors(2, f)
+        self.fv = vectors(3, b, f)
+        self.fa = scalars(ti.i32, b, f)
+        self.block_load = vectors((b + BLOCK - 1) // BLOCK, f)
+        self.load = vectors(f)
+        geometry = np.zeros((2, max(f, 1), 3))
+        geometry[POINT, :f] = np.asarray(points, np.float64).reshape(-1, 3)[:f]
+        geometry[NORMAL, :f] = model.facet_normal
+        self.fg.from_numpy(geometry)
+
+
+    def views(self) -> dict:
+        return {"facet_point": View(self.fg, POINT), "facet_shear": View(self.fv, SHEAR),
+                "facet_roll": View(self.fv, ROLL), "facet_force": View(self.fv, FORCE), "facet_active": View(self.fa)}
+
+    @staticmethod
+    @ti.func
+    def ball_contacts(law_key: ti.template(), params: F2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, facet_count: ti.i32,
+                      dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
+                      force: ti.template(), torque: ti.template()):
+        for f in range(facet_count):
+            normal = fg[NORMAL, f]
+            overlap = ri - (xi - fg[POINT, f]).dot(normal)
+            was_active = fa[i, f]
+            if overlap > 0.0 or was_active == 1:
+                arm = -(ri - 0.5 * overlap) * normal
+                rel_velocity = vi + wi.cross(arm) - facet_velocity[f]
+                r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_FACET]), params, BALL_FACET, -1.0, ri, -1.0, mi, overlap, normal, rel_velocity, wi,
+                                  0.5 * wi, fv[SHEAR, i, f], fv[ROLL, i, f], was_active, dt)
+                fv[SHEAR, i, f] = r.shear_spring
+                fv[ROLL, i, f] = r.roll_moment
+                fa[i, f] = 1 if overlap > 0.0 else 0
+                fv[FORCE, i, f] = r.force
+                force += r.force
+                torque += arm.cross(r.force) + r.moment
+
+    @staticmethod
+    @ti.func
+    def advance(fg: V2, facet_velocity: V1, facet_count: ti.i32, dt: ti.f64):
+        ti.loop_config(serialize=True)
+        for f in range(facet_count):
+            fg[POINT, f] += facet_velocity[f] * dt
 
 
 @ti.kernel
-def cap_state(facet_force: V2, facet_active: I2, radius: F1, ball_count: ti.i32, cap: ti.i32,
-              other_cap: ti.i32, emod: ti.f64, facet_point: V1, out: F1):
+def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: V2, load: V1):
+    """load[f] = force the balls exert on plane f [N]: partial sums per block of balls, then over
+    the blocks in order (deterministic, parallel)."""
+    blocks = (ball_count + BLOCK - 1) // BLOCK
+    for pair in range(blocks * facet_count):
+        block = pair // facet_count
+        f = pair % facet_count
+        partial = vec3(0.0)
+        for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
+            partial -= fv[FORCE, i, f]
+        block_load[block, f] = partial
+    for f in range(facet_count):
+        total = vec3(0.0)
+        for block in range(blocks):
+            total += block_load[block, f]
+        load[f] = total
+
+
+@ti.kernel
+def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, ball_count: ti.i32, cap: ti.i32, other_cap: ti.i32, emod: ti.f64,
+              block_load: V2, out: F1):
     """What the servo needs in one launch and one read-back.
 
-    out[0] <- z force of the balls on facet `cap` [N]; out[1] <- the summed
+    out[0] <- z force of the balls on plane `cap` [N]; out[1] <- the summed
     normal stiffness of its active contacts, pi E r each [N/m]; out[2] <- the
-    z distance from `other_cap` to `cap` [m]. Summed in ball order (deterministic).
+    z distance from `other_cap` to `cap` [m]. Block partial sums, then in
+    block order (deterministic).
     """
-    load = 0.0
-    stiffness = 0.0
+    blocks = (ball_count + BLOCK - 1) // BLOCK
+    for block in range(blocks):
+        load = 0.0
+        stiffness = 0.0
+        for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
+            if fa[i, cap] == 1:
+                load -= fv[FORCE, i, cap][2]
+                stiffness += math.pi * emod * ps[RADIUS, i]
+        block_load[block, 0] = vec3(load, stiffness, 0.0)
+    total_load = 0.0
+    total_stiffness = 0.0
     ti.loop_config(serialize=True)
-    for i in range(ball_count):
-        if facet_active[i, cap] == 1:
-            load -= facet_force[i, cap][2]
-            stiffness += math.pi * emod * radius[i]
-    out[0] = load
-    out[1] = stiffness
-    out[2] = facet_point[cap][2] - facet_point[other_cap][2]
+    for block in range(blocks):
+        total_load += block_load[block, 0][0]
+        total_stiffness += block_load[block, 0][1]
+    out[0] = total_load
+    out[1] = total_stiffness
+    out[2] = fg[POINT, cap][2] - fg[POINT, other_cap][2]
+
+
+class Rings:
+    """What every ring kind holds: rv (3, R) vec3 [POSITION] centre [m], [VELOCITY] [m/s],
+    [LOAD] the balls' resultant load [N]; and, for smooth rings only, per-ball contact arrays
+    bv (3, B) vec3 [SHEAR, ROLL, FORCE on the ball], bi (2, B) i32 [RING, ACTIVE] and a block
+    scratch (nb, R). A kind without rings keeps one-entry arrays (the step kernel's signature
+    is the same for all)."""
+
+    name = "rings"
+    kind = 0  # RING_KINDS index
+
+    def __init__(self, model, per_ball: bool = False):
+        rings = model.rings
+        count = rings.count if rings is not None else 0
+        b = model.ball_count if per_ball else 0
+        self.rv = vectors(3, count)
+        self.bv = vectors(3, b)
+        self.bi = scalars(ti.i32, 2, b)
+        self.block = vectors(((b + BLOCK - 1) // BLOCK) if b else 1, count)
+        if rings is not None:
+            centre = np.zeros((3, count, 3))
+            centre[POSITION, :, 2] = rings.z_center
+            self.rv.from_numpy(centre)
+
+
+    def views(self) -> dict:
+        return {"ring_position": View(self.rv, POSITION), "ring_velocity": View(self.rv, VELOCITY)}
+
+
+class NoRings(Rings):
+    """No ring stack (scenes of listed balls and facets)."""
+
+    kind = 0
+
+
+    def views(self) -> dict:
+        return {}
+
+
+class PebbleRings(Rings):
+    """Clumps of pebbles: the pebbles are particles of the neighbour list (family BALL_PEBBLE);
+    the ring gathers their loads through the reverse list, moves in x-y and carries them along."""
+
+    kind = 1
+
+    @staticmethod
+    @ti.func
+    def advance(pv: V2, rv: V2, sv: V3, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
+                ring_count: ti.i32, per_ring: ti.i32, rings_free: ti.f64, alpha: ti.f64, dt: ti.f64):
+        width = sv.shape[2]
+        for r in range(ring_count):
+            force = vec3(0.0)
+            for p in range(r * per_ring, (r + 1) * per_ring):
+                q = ball_count + p
+                for k in range(rev[q, 0]):
+                    flat = rev[q, 1 + k]
+                    force += sv[SLOT_FORCE, flat // width, flat % width]
+            rv[LOAD, r] = force
+            v = ring_velocity_step(force, rv[VELOCITY, r], ring_mass[r], rings_free, alpha, dt)
+            rv[VELOCITY, r] = v
+            rv[POSITION, r] += v * dt
+        max_displacement_sq = 0.0
+        for p in range(ring_count * per_ring):
+            q = ball_count + p
+            r = p // per_ring
+            x = rv[POSITION, r] + pebble_offset[p]
+            pv[X, q] = x
+            pv[VEL, q] = rv[VELOCITY, r]
+            ti.atomic_max(max_displacement_sq, (x - pv[REF, q]).norm_sqr())
+        motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
+
+
+class SmoothRings(Rings):
+    """Each ring's inner face an exact cylinder band of radius inner_radius.
+
+    A ball meets the band that holds its centre's height (one ring contact per
+    ball, so the faces of aligned rings are never counted twice); the law is
+    the ball_pebble family with the face as a flat piece (Rbar = r_ball).
+    Reactions are summed per (block of balls, ring), then per ring in block
+    order (deterministic).
+    """
+
+    kind = 2
+
+    def __init__(self, model):
+        super().__init__(model, per_ball=True)
+        whole = self.bi.to_numpy()
+        whole[RING] = -1
+        self.bi.from_numpy(whole)
+
+
+    def views(self) -> dict:
+        return {**super().views(), "ring_contact": View(self.bi, RING), "ring_shear": View(self.bv, SHEAR),
+                "ring_roll": View(self.bv, ROLL), "ring_active": View(self.bi, ACTIVE),
+                "ring_contact_force": View(self.bv, FORCE)}
+
+    @staticmethod
+    @ti.func
+    def ball_contacts(law_key: ti.template(), params: F2, rv: V2, bv: V2, bi: I2, ring_mass: F1, ring_count: ti.i32,
+                      height: ti.f64, inner_radius: ti.f64, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3,
+                      ri: ti.f64, mi: ti.f64, force: ti.template(), torque: ti.template()):
+        k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(xi[2] / height), ti.i32)))
+        if bi[RING, i] != k:  # moved to another ring: a new contact surface
+            bi[RING, i] = k
+            bv[SHEAR, i] = vec3(0.0)
+            bv[ROLL, i] = vec3(0.0)
+            bi[ACTIVE, i] = 0
+            bv[FORCE, i] = vec3(0.0)
+        planar = vec3(xi[0] - rv[POSITION, k][0], xi[1] - rv[POSITION, k][1], 0.0)
+        rho = planar.norm()
+        overlap = ri + rho - inner_radius
+        if rho <= 0.0:
+            overlap = -1.0
+        was_active = bi[ACTIVE, i]
+        if overlap > 0.0 or was_active == 1:
+            outward = planar / ti.max(rho, 1e-300)
+            arm = (ri - 0.5 * overlap) * outward
+            rel_velocity = vi + wi.cross(arm) - rv[VELOCITY, k]
+            r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_PEBBLE]), params, BALL_PEBBLE, -1.0, ri, ring_mass[k], mi, overlap, -outward, rel_velocity,
+                              wi, 0.5 * wi, bv[SHEAR, i], bv[ROLL, i], was_active, dt)
+            bv[SHEAR, i] = r.shear_spring
+            bv[ROLL, i] = r.roll_moment
+            bi[ACTIVE, i] = 1 if overlap > 0.0 else 0
+            bv[FORCE, i] = r.force
+            force += r.force
+            torque += arm.cross(r.force) + r.moment
+
+    @staticmethod
+    @ti.func
+    def advance(rv: V2, bv: V2, bi: I2, block: V2, ring_mass: F1, ball_count: ti.i32, ring_count: ti.i32,
+                rings_free: ti.f64, alpha: ti.f64, dt: ti.f64):
+        blocks = (ball_count + BLOCK - 1) // BLOCK
+        for pair in range(blocks * ring_count):
+            b = pair // ring_count
+            r = pair % ring_count
+            partial = vec3(0.0)
+            for i in range(b * BLOCK, ti.min(ball_count, (b + 1) * BLOCK)):
+                if bi[RING, i] == r:
+                    partial -= bv[FORCE, i]
+            block[b, r] = partial
+        for r in range(ring_count):
+            force = vec3(0.0)
+            for b in range(blocks):
+                force += block[b, r]
+            rv[LOAD, r] = force
+            v = ring_velocity_step(force, rv[VELOCITY, r], ring_mass[r], rings_free, alpha, dt)
+            rv[VELOCITY, r] = v
+            rv[POSITION, r] += v * dt
+
+
+RING_KINDS = (NoRings, PebbleRings, SmoothRings)
 
 
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,
@@ -153,69 +390,10 @@ def servo_velocity(target_stress: float, stress: float, area: float, stiffness: 
     return float(max(-max_velocity, min(max_velocity, v)))
 
 
-@ti.kernel
-def smooth_ring_step(position: V1, velocity: V1, spin: V1, radius: F1, mass: F1, family_params: F2,
-                     family: ti.i32, ball_count: ti.i32, ring_count: ti.i32, ring_height: ti.f64,
-                     inner_radius: ti.f64, ring_position: V1, ring_velocity: V1, ring_mass: F1, ring_force: V1,
-                     contact_ring: I1, contact_shear: V1, contact_roll: V1, contact_active: I1, contact_force: V1,
-                     ball_force: V1, ball_torque: V1, block_force: V2, rings_free: ti.i32, alpha: ti.f64,
-                     dt: ti.f64):
-    """Smooth rings: each ring's inner face is an exact cylinder band of radius inner_radius.
-
-    A ball meets the band that holds its centre's height (one ring contact per
-    ball, so the faces of aligned rings are never counted twice); the law is
-    the ball_pebble family with the face as a flat piece (Rbar = r_ball).
-    Reactions are summed per (block of balls, ring), then per ring in block
-    order (deterministic), and drive the rings as in advance_rings.
-    """
-    for i in range(ball_count):
-        x = position[i]
-        ri = radius[i]
-        k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(x[2] / ring_height), ti.i32)))
-        if contact_ring[i] != k:  # moved to another ring: a new contact surface
-            contact_ring[i] = k
-            contact_shear[i] = vec3(0.0)
-            contact_roll[i] = vec3(0.0)
-            contact_active[i] = 0
-            contact_force[i] = vec3(0.0)
-        planar = vec3(x[0] - ring_position[k][0], x[1] - ring_position[k][1], 0.0)
-        rho = planar.norm()
-        overlap = ri + rho - inner_radius
-        if overlap > 0.0 and rho > 0.0:
-            outward = planar / rho
-            normal = -outward  # piece 1 the ring face, piece 2 the ball
-            c = laws.rrlinear_constants(family_params, family, -1.0, ri, ring_mass[k], mass[i])
-            arm = (ri - 0.5 * overlap) * outward
-            rel_velocity = velocity[i] + spin[i].cross(arm) - ring_velocity[k]
-            res = laws.rrlinear(c, overlap, normal, rel_velocity, spin[i], 0.5 * spin[i], contact_shear[i],
-                                contact_roll[i], contact_active[i], dt)
-            contact_shear[i] = res.shear_spring
-            contact_roll[i] = res.roll_moment
-            contact_active[i] = 1
-            contact_force[i] = res.force
-            ball_force[i] += res.force
-            ball_torque[i] += arm.cross(res.force) + res.moment
-        elif contact_active[i] == 1:
-            contact_shear[i] = vec3(0.0)
-            contact_roll[i] = vec3(0.0)
-            contact_active[i] = 0
-            contact_force[i] = vec3(0.0)
-    # Reactions: partial sums per (block of balls, ring), then per ring in
-    # block order, so the result does not depend on thread scheduling.
-    block_count = (ball_count + BLOCK - 1) // BLOCK
-    for pair in range(block_count * ring_count):
-        block = pair // ring_count
-        r = pair % ring_count
-        partial = vec3(0.0)
-        for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
-            if contact_ring[i] == r:
-                partial -= contact_force[i]
-        block_force[block, r] = partial
-    for r in range(ring_count):
-        force = vec3(0.0)
-        for block in range((ball_count + BLOCK - 1) // BLOCK):
-            force += block_force[block, r]
-        ring_force[r] = force
-        v = ring_velocity_step(force, ring_velocity[r], ring_mass[r], rings_free, alpha, dt)
-        ring_velocity[r] = v
-        ring_position[r] += v * dt
+def boundaries_for(model, facet_points: np.ndarray) -> tuple:
+    """The boundaries of a model, in the order the stepper visits them: planes, then the ring slot."""
+    if model.rings is None:
+        rings = NoRings(model)
+    else:
+        rings = (SmoothRings if model.rings.smooth else PebbleRings)(model)
+    return Planes(model, facet_points), rings

@@ -57,10 +57,15 @@ class DampingConfig:
     local: float = _f(0.7, min=0.0, lt=1.0, doc="local damping coefficient alpha [-]")
 
 
+# Contact laws by name: tdem.laws.LAWS holds one entry for each (a test checks they agree).
+CONTACT_MODELS = ("rrlinear",)
+
+
 @dataclass(frozen=True, kw_only=True)
 class ContactFamilyConfig:
     """Parameters of one PFC rrlinear contact family (deformability method)."""
 
+    model: str = _f("rrlinear", choices=CONTACT_MODELS, doc="contact law (tdem.laws.LAWS)")
     emod: float = _f(gt=0.0, doc="effective modulus E* [Pa]")
     kratio: float = _f(1.0, gt=0.0, doc="normal-to-shear stiffness ratio kn/ks [-]")
     fric: float = _f(0.5, min=0.0, doc="friction coefficient [-]")

@@ -40,6 +40,10 @@ ContactResult = ti.types.struct(
 )
 
 
+# Rows of the family table: the three contact families of the paper's Table 1.
+BALL_BALL, BALL_FACET, BALL_PEBBLE = 0, 1, 2
+FAMILY_NAMES = ("ball_ball", "ball_facet", "ball_pebble")
+
 # Family parameter columns of Model.family_params (one row per contact family).
 EMOD, KRATIO, FRIC, RR_FRIC, DP_NRATIO, DP_SRATIO, DP_MODE = range(7)
 FAMILY_PARAM_COUNT = 7
@@ -99,6 +103,56 @@ def carry_into_plane(stored: vec3, normal: vec3, twist_angle: ti.f64) -> vec3:
     return result
 
 
+# Sub-models: normal x tangential x rolling (LIGGGHTS contact_models.h), each
+# owning its part of the history. A law composes one of each.
+
+
+@ti.func
+def linear_normal(c: ContactConstants, overlap: ti.f64, normal_speed: ti.f64):
+    """Linear spring and dashpot: (spring force F_n^l >= 0, dashpot force) [N]; dp_mode 1/3 allow no tension."""
+    spring = c.kn * overlap
+    damping = -c.cn * normal_speed
+    if (c.dp_mode == 1 or c.dp_mode == 3) and spring + damping < 0.0:
+        damping = -spring  # no tension from the dashpot
+    return spring, damping
+
+
+@ti.func
+def coulomb_tangential(c: ContactConstants, normal: vec3, shear_velocity: vec3, normal_spring: ti.f64,
+                       shear_old: vec3, twist_angle: ti.f64, active_fraction: ti.f64, dt: ti.f64):
+    """Incremental linear shear spring capped at fric x F_n^l, with a shear dashpot.
+
+    Returns (new shear spring force = history, dashpot force, 1 when sliding).
+    """
+    shear_spring = carry_into_plane(shear_old, normal, twist_angle)
+    shear_spring -= c.ks * shear_velocity * dt * active_fraction
+    sliding = 0
+    shear_limit = c.fric * normal_spring
+    shear_norm = shear_spring.norm()
+    if shear_norm > shear_limit:
+        sliding = 1
+        shear_spring *= shear_limit / shear_norm
+    shear_damping = -c.cs * shear_velocity
+    if sliding == 1 and c.dp_mode >= 2:
+        shear_damping = vec3(0.0)
+    return shear_spring, shear_damping, sliding
+
+
+@ti.func
+def linear_rolling(c: ContactConstants, normal: vec3, rel_spin: vec3, normal_spring: ti.f64, roll_old: vec3,
+                   twist_angle: ti.f64, dt: ti.f64) -> vec3:
+    """Rolling spring kr on the bend part of the relative rotation, capped at mu_r Rbar F_n^l; no twist, no dashpot."""
+    rel_rotation = rel_spin * dt
+    bend = rel_rotation - rel_rotation.dot(normal) * normal
+    roll_moment = carry_into_plane(roll_old, normal, twist_angle)
+    roll_moment -= c.kr * bend
+    roll_limit = c.rr_limit * normal_spring
+    roll_norm = roll_moment.norm()
+    if roll_norm > roll_limit:
+        roll_moment *= roll_limit / roll_norm
+    return roll_moment
+
+
 @ti.func
 def rrlinear(c: ContactConstants, overlap: ti.f64, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
              mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: ti.f64) -> ContactResult:
@@ -122,34 +176,43 @@ def rrlinear(c: ContactConstants, overlap: ti.f64, normal: vec3, rel_velocity: v
     if was_active == 0 and approach > 0.0:
         active_fraction = ti.min(1.0, overlap / approach)
 
-    normal_spring = c.kn * overlap
-    normal_damping = -c.cn * normal_speed
-    if (c.dp_mode == 1 or c.dp_mode == 3) and normal_spring + normal_damping < 0.0:
-        normal_damping = -normal_spring  # no tension from the dashpot
-
-    shear_spring = carry_into_plane(shear_old, normal, twist_angle)
-    shear_spring -= c.ks * shear_velocity * dt * active_fraction
-    sliding = 0
-    shear_limit = c.fric * normal_spring
-    shear_norm = shear_spring.norm()
-    if shear_norm > shear_limit:
-        sliding = 1
-        shear_spring *= shear_limit / shear_norm
-    shear_damping = -c.cs * shear_velocity
-    if sliding == 1 and c.dp_mode >= 2:
-        shear_damping = vec3(0.0)
-
-    # Rolling: only the bend part of the relative rotation loads the spring;
-    # twist carries no stiffness (rrlinear), no rolling dashpot.
-    rel_rotation = rel_spin * dt
-    bend = rel_rotation - rel_rotation.dot(normal) * normal
-    roll_moment = carry_into_plane(roll_old, normal, twist_angle)
-    roll_moment -= c.kr * bend
-    roll_limit = c.rr_limit * normal_spring
-    roll_norm = roll_moment.norm()
-    if roll_norm > roll_limit:
-        roll_moment *= roll_limit / roll_norm
-
+    normal_spring, normal_damping = linear_normal(c, overlap, normal_speed)
+    shear_spring, shear_damping, sliding = coulomb_tangential(c, normal, shear_velocity, normal_spring, shear_old,
+                                                              twist_angle, active_fraction, dt)
+    roll_moment = linear_rolling(c, normal, rel_spin, normal_spring, roll_old, twist_angle, dt)
     force = (normal_spring + normal_damping) * normal + shear_spring + shear_damping
     return ContactResult(force=force, moment=roll_moment, shear_spring=shear_spring,
                          roll_moment=roll_moment, normal_spring=normal_spring, sliding=sliding)
+
+
+# One registry of contact laws, addressed by the name a family's config gives
+# (contact.<family>.model; tdem.config.CONTACT_MODELS lists the same names).
+# A law is its constants (from the family row and the two pieces) and its
+# evaluation; the contact kernel picks a family's law at compile time.
+LAWS = {"rrlinear": (rrlinear_constants, rrlinear)}
+
+
+def family_laws(key: str) -> tuple:
+    """The LAWS entry of each family, from a key of comma-joined law names in family order (what a
+    kernel takes as a template argument: a string is hashable, a tuple of functions is not)."""
+    return tuple(LAWS[name] for name in key.split(","))
+
+
+def one_listed_law(key: str) -> bool:
+    """True when ball_ball and ball_pebble use the same law (one inlined copy serves both)."""
+    names = key.split(",")
+    return names[BALL_BALL] == names[BALL_PEBBLE]
+
+
+@ti.func
+def evaluate(law: ti.template(), params: ti.template(), family: ti.i32, radius_1: ti.f64, radius_2: ti.f64,
+             mass_1: ti.f64, mass_2: ti.f64, overlap: ti.f64, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
+             mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: ti.f64) -> ContactResult:
+    """One contact of any piece pair for one step: the law's result in contact, zero load and
+    cleared history (the contact is lost) otherwise. ``law`` is a LAWS entry."""
+    result = ContactResult(force=vec3(0.0), moment=vec3(0.0), shear_spring=vec3(0.0), roll_moment=vec3(0.0),
+                           normal_spring=0.0, sliding=0)
+    if overlap > 0.0:
+        c = ti.static(law[0])(params, family, radius_1, radius_2, mass_1, mass_2)
+        result = ti.static(law[1])(c, overlap, normal, rel_velocity, rel_spin, mean_spin, shear_old, roll_old, was_active, dt)
+    return result

@@ -8,18 +8,14 @@ rows of a small parameter table indexed by the constants below.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 import taichi as ti
 
-from . import laws
+from . import laws, storage
 from .boundaries import RingGeometry
 from .config import Config, ContactFamilyConfig
 
-# Rows of Model.family_params.
-BALL_BALL, BALL_FACET, BALL_PEBBLE = 0, 1, 2
-FAMILY_NAMES = ("ball_ball", "ball_facet", "ball_pebble")
+from .laws import BALL_BALL, BALL_FACET, BALL_PEBBLE, FAMILY_NAMES  # noqa: F401 - rows of family_params
 
 
 def family_row(family: ContactFamilyConfig) -> list[float]:
@@ -35,53 +31,57 @@ def family_row(family: ContactFamilyConfig) -> list[float]:
     return row
 
 
-@dataclass
 class Model:
-    """Static data of a run. Host copies are numpy; device copies Taichi ndarrays.
+    """Static data of a run, built once and then only read.
 
     ball_count: number of free balls (indices 0..ball_count-1).
-    radius: (P,) f64 [m] for all particles (balls then pebbles).
-    mass: (P,) f64 [kg]; a pebble carries its ring's mass (the contact's inertial mass).
-    inertia: (P,) f64 [kg m^2], 2/5 m r^2 for balls.
+    initial_radius, initial_mass, initial_inertia: (P,) f64 [m], [kg], [kg m^2] of all
+    particles (balls then pebbles) at the start; a pebble carries its ring's mass
+    (the contact's inertial mass). The current values live in the State (radius
+    expansion grows them).
     body: (P,) i32, -1 for a ball, the ring index for a pebble.
-    family_params: (3, 7) f64, rows BALL_BALL, BALL_FACET, BALL_PEBBLE.
-    facet_names: names of the planes, in facet index order.
-    facet_normal: (F, 3) f64 unit normals pointing into the domain.
+    family_params: (3, 7) f64 Table 1 rows BALL_BALL, BALL_FACET, BALL_PEBBLE (the
+    Control holds the active table, which stages may change).
+    laws: the tdem.laws.LAWS entry of each family, chosen at compile time.
+    facet_names; facet_normal: (F, 3) f64 unit normals pointing into the domain.
     dt [s], gravity (3,) [m/s^2], local_damping [-], skin [m].
-    rings: the clump-ring stack whose pebbles follow the balls, or None.
+    rings: the ring stack, or None; pebble_offset (Q,) vec3 and ring_mass (R,) f64 on the device.
     """
 
-    ball_count: int
-    radius: np.ndarray
-    mass: np.ndarray
-    inertia: np.ndarray
-    body: np.ndarray
-    family_params: np.ndarray
-    facet_names: tuple[str, ...]
-    facet_normal: np.ndarray
-    dt: float
-    gravity: np.ndarray
-    local_damping: float
-    skin: float
-    initial_slots: int
-    rings: "RingGeometry | None" = None
-
-    def __post_init__(self) -> None:
-        if self.rings is not None:
-            self.d_pebble_offset = _nd_vec3(self.rings.pebble_offset)
-            self.d_ring_mass = _nd_f64(self.rings.mass)
-        self.d_radius = _nd_f64(self.radius)
-        self.d_mass = _nd_f64(self.mass)
-        self.d_inertia = _nd_f64(self.inertia)
-        self.d_body = ti.ndarray(ti.i32, shape=len(self.body))
-        self.d_body.from_numpy(self.body.astype(np.int32))
-        self.d_family_params = ti.ndarray(ti.f64, shape=self.family_params.shape)
-        self.d_family_params.from_numpy(self.family_params)
-        self.d_facet_normal = _nd_vec3(self.facet_normal)
+    def __init__(self, *, ball_count: int, radius: np.ndarray, mass: np.ndarray, inertia: np.ndarray,
+                 body: np.ndarray, family_params: np.ndarray, facet_names: tuple[str, ...],
+                 facet_normal: np.ndarray, dt: float, gravity: np.ndarray, local_damping: float, skin: float,
+                 initial_slots: int, rings: "RingGeometry | None" = None,
+                 law_names: tuple[str, str, str] = ("rrlinear",) * 3):
+        self.ball_count = int(ball_count)
+        self.initial_radius = np.asarray(radius, np.float64)
+        self.initial_mass = np.asarray(mass, np.float64)
+        self.initial_inertia = np.asarray(inertia, np.float64)
+        self.body = np.asarray(body, np.int32)
+        self.family_params = np.asarray(family_params, np.float64)
+        self.facet_names = tuple(facet_names)
+        self.facet_normal = np.asarray(facet_normal, np.float64).reshape(-1, 3)
+        self.dt = float(dt)
+        self.gravity = np.asarray(gravity, np.float64)
+        self.local_damping = float(local_damping)
+        self.skin = float(skin)
+        self.initial_slots = int(initial_slots)
+        self.rings = rings
+        self.law_names = tuple(law_names)
+        self.law_key = ",".join(self.law_names)  # the step kernel's template argument (tdem.laws.family_laws)
+        laws.family_laws(self.law_key)  # every name is registered
+        self.pebble_count = len(rings.pebble_ring) if rings is not None else 0
+        self.ring_count = rings.count if rings is not None else 0
+        self.pebbles_per_ring = self.pebble_count // self.ring_count if self.ring_count else 0
+        self.pebble_offset = storage.vectors(self.pebble_count)
+        self.ring_mass = storage.scalars(ti.f64, self.ring_count)
+        if rings is not None:
+            storage.load(self.pebble_offset, rings.pebble_offset)
+            storage.load(self.ring_mass, rings.mass)
 
     @property
     def particle_count(self) -> int:
-        return len(self.radius)
+        return len(self.initial_radius)
 
     @property
     def facet_count(self) -> int:
@@ -89,23 +89,6 @@ class Model:
 
     def facet_index(self, name: str) -> int:
         return self.facet_names.index(name)
-
-
-def _nd_f64(values: np.ndarray) -> ti.Ndarray:
-    arr = ti.ndarray(ti.f64, shape=max(len(values), 1))
-    if len(values):
-        padded = np.zeros(arr.shape, np.float64)
-        padded[: len(values)] = values
-        arr.from_numpy(padded)
-    return arr
-
-
-def _nd_vec3(values: np.ndarray) -> ti.Ndarray:
-    arr = ti.Vector.ndarray(3, ti.f64, shape=max(len(values), 1))
-    padded = np.zeros((arr.shape[0], 3), np.float64)
-    padded[: len(values)] = np.asarray(values, np.float64).reshape(-1, 3)
-    arr.from_numpy(padded)
-    return arr
 
 
 def sphere_mass(radius: np.ndarray, density: np.ndarray) -> np.ndarray:
@@ -139,6 +122,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         facet_names = tuple(f.name for f in config.facets)
         facet_normal = np.array([f.normal for f in config.facets], np.float64)
     return Model(
+        law_names=tuple(getattr(contact, name).model for name in FAMILY_NAMES),
         ball_count=len(ball_radius),
         radius=np.concatenate(radius),
         mass=np.concatenate(mass),
@@ -157,9 +141,10 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
 
 
 def critical_timestep(model: Model) -> float:
-    """sqrt(m/k) of the smallest ball against its stiffest contact [s] (pfc_formulas.md section 4)."""
-    r = model.radius[: model.ball_count]
-    m = model.mass[: model.ball_count]
+    """sqrt(m/k) of the smallest ball against its stiffest contact [s] (pfc_formulas.md section 4), at the
+    model's initial radii (sqrt(m/k) scales with the radius)."""
+    r = model.initial_radius[: model.ball_count]
+    m = model.initial_mass[: model.ball_count]
     emod = model.family_params[:, laws.EMOD].max()
     kn = math.pi * emod * r  # the ball-facet form, the stiffest for a given radius
     return float(np.min(np.sqrt(m / kn)))

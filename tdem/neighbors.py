@@ -8,8 +8,13 @@ list (for each particle, the slots where it is the partner) lets forces be
 gathered per particle without float atomics, so runs are bitwise repeatable
 (design.md principle 4).
 
-Cell binning and the reverse list are filled serially: the fill order decides
-the slot order, and a serial pass is the cheap way to make it deterministic.
+Everything runs in parallel and still gives the same lists on every run:
+particles are counted into cells with integer atomics, the cell offsets come
+from a blocked prefix sum, and each cell's (and each reverse row's) entries
+are sorted by index after the scatter, so the order never depends on thread
+scheduling. Buffers that overflow (slots per ball, reverse entries, cells)
+report the size they needed and the host grows them (JAX-MD's partition.py
+pattern): `NeighborSearch.rebuild` answers every overflow before it returns.
 """
 
 
@@ -18,58 +23,51 @@ import math
 import numpy as np
 import taichi as ti
 
+from .storage import F1, F2, I1, I2, I3, V2, V3, View, scalars, vectors
+
 vec3 = ti.math.vec3
 ivec3 = ti.math.ivec3
-V1 = ti.types.ndarray(dtype=vec3, ndim=1)
-V2 = ti.types.ndarray(dtype=vec3, ndim=2)
-F1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
-I1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-I2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 
 MAX_CELLS_PER_AXIS = 256
+SCAN_BLOCK = 512  # cells per block of the prefix sum
+
+# Leading index of ContactSlots.sv (vec3) and ContactSlots.si (i32).
+SHEAR, ROLL, FORCE, TORQUE = range(4)
+PARTNER, ACTIVE = range(2)
 
 
 class ContactSlots:
-    """Per-ball slot arrays of one neighbour list.
+    """Per-ball slot arrays of one neighbour list, packed.
 
-    count: (B,) i32 partners in each row; partner: (B, S) i32 particle index;
-    shear: (B, S) vec3 f64 linear shear force [N]; roll: (B, S) vec3 f64
-    rolling moment [N m]; active: (B, S) i32 1 while in contact;
-    force: (B, S) vec3 f64 contact force on the partner [N];
-    torque: (B, S) vec3 f64 moment on the partner about its centre [N m].
+    count: (B,) i32 partners in each row.
+    sv: (4, B, S) vec3 f64: [SHEAR] linear shear force [N], [ROLL] rolling moment
+    [N m], [FORCE] contact force on the partner [N], [TORQUE] moment on the
+    partner about its centre [N m]. si: (2, B, S) i32: [PARTNER] particle index,
+    [ACTIVE] 1 while in contact. The attributes named after each quantity are
+    host views (shear, roll, force, torque, partner, active).
     """
 
     NAMES = ("count", "partner", "shear", "roll", "active", "force", "torque")
 
     def __init__(self, ball_count: int, slots: int):
-        rows = max(ball_count, 1)
         self.ball_count = ball_count
         self.slots = slots
-        self.count = ti.ndarray(ti.i32, shape=rows)
-        self.partner = ti.ndarray(ti.i32, shape=(rows, slots))
-        self.shear = ti.Vector.ndarray(3, ti.f64, shape=(rows, slots))
-        self.roll = ti.Vector.ndarray(3, ti.f64, shape=(rows, slots))
-        self.active = ti.ndarray(ti.i32, shape=(rows, slots))
-        self.force = ti.Vector.ndarray(3, ti.f64, shape=(rows, slots))
-        self.torque = ti.Vector.ndarray(3, ti.f64, shape=(rows, slots))
-        for name in ("count", "partner", "active"):
-            getattr(self, name).fill(0)
-        for name in ("shear", "roll", "force", "torque"):
-            getattr(self, name).fill(0.0)
+        self.count = scalars(ti.i32, ball_count)
+        self.sv = vectors(4, ball_count, slots)
+        self.si = scalars(ti.i32, 2, ball_count, slots)
+        self.shear, self.roll, self.force, self.torque = (View(self.sv, k) for k in range(4))
+        self.partner, self.active = View(self.si, PARTNER), View(self.si, ACTIVE)
 
 
 class ReverseList:
-    """For each particle, the flat slot indices (i * S + k) where it is partner.
-
-    count: (P,) i32; slot: (P, R) i32.
-    """
+    """For each particle q, rev[q, 0] = how many slots name it as partner, rev[q, 1:] their flat
+    indices (i * S + k), ascending. count and slot are host views."""
 
     def __init__(self, particle_count: int, capacity: int):
         self.capacity = capacity
-        self.count = ti.ndarray(ti.i32, shape=max(particle_count, 1))
-        self.slot = ti.ndarray(ti.i32, shape=(max(particle_count, 1), capacity))
-        self.count.fill(0)
-        self.slot.fill(0)
+        self.rev = scalars(ti.i32, particle_count, capacity + 1)
+        self.count = View(self.rev, cols=0)
+        self.slot = View(self.rev, cols=slice(1, None))
 
 
 class CellGrid:
@@ -77,22 +75,23 @@ class CellGrid:
 
     def __init__(self, particle_count: int, cell_count: int):
         self.cell_count = cell_count
-        self.cell_of = ti.ndarray(ti.i32, shape=max(particle_count, 1))
-        self.cell_start = ti.ndarray(ti.i32, shape=cell_count + 1)
-        self.cursor = ti.ndarray(ti.i32, shape=cell_count)
-        self.cell_particles = ti.ndarray(ti.i32, shape=max(particle_count, 1))
+        self.cell_of = scalars(ti.i32, particle_count)
+        self.cell_start = scalars(ti.i32, cell_count + 1)
+        self.cell_fill = scalars(ti.i32, cell_count)
+        self.block_offset = scalars(ti.i32, (cell_count + SCAN_BLOCK - 1) // SCAN_BLOCK + 1)
+        self.cell_particles = scalars(ti.i32, particle_count)
 
 
 @ti.kernel
-def bounding_box(position: V1, particle_count: ti.i32, box: F1):
-    """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres."""
+def bounding_box(pv: V2, particle_count: ti.i32, box: F1):
+    """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres (pv[0] = positions)."""
     for c in ti.static(range(3)):
         box[c] = 1e300
         box[3 + c] = -1e300
     for i in range(particle_count):
         for c in ti.static(range(3)):
-            ti.atomic_min(box[c], position[i][c])
-            ti.atomic_max(box[3 + c], position[i][c])
+            ti.atomic_min(box[c], pv[0, i][c])
+            ti.atomic_max(box[3 + c], pv[0, i][c])
 
 
 @ti.func
@@ -102,45 +101,61 @@ def cell_coords(x: vec3, origin: vec3, cell_size: ti.f64, dims: ivec3) -> ivec3:
 
 
 @ti.kernel
-def bin_particles(position: V1, particle_count: ti.i32, origin: vec3, cell_size: ti.f64, dims: ivec3,
-                  cell_of: I1, cell_start: I1, cursor: I1, cell_particles: I1):
+def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: vec3, cell_size: ti.f64,
+                  dims: ivec3, cell_of: I1, cell_start: I1, cell_fill: I1, block_offset: I1, cell_particles: I1):
     """Counting sort of particles by cell; ascending particle index within a cell."""
-    for c in range(cell_start.shape[0]):
-        cell_start[c] = 0
+    for c in range(cell_count):
+        cell_fill[c] = 0
     for i in range(particle_count):
-        cell = cell_coords(position[i], origin, cell_size, dims)
-        cell_of[i] = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+        cell = cell_coords(pv[0, i], origin, cell_size, dims)
+        flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+        cell_of[i] = flat
+        ti.atomic_add(cell_fill[flat], 1)
+    # Blocked exclusive prefix sum of the counts: within blocks in parallel,
+    # then over the block totals, then the block offsets added back.
+    blocks = (cell_count + SCAN_BLOCK - 1) // SCAN_BLOCK
+    for b in range(blocks):
+        running = 0
+        for c in range(b * SCAN_BLOCK, ti.min(cell_count, (b + 1) * SCAN_BLOCK)):
+            cell_start[c] = running
+            running += cell_fill[c]
+        block_offset[b + 1] = running
     ti.loop_config(serialize=True)
-    for i in range(particle_count):
-        cell_start[cell_of[i] + 1] += 1
-    ti.loop_config(serialize=True)
-    for c in range(cursor.shape[0]):
-        cell_start[c + 1] += cell_start[c]
-    for c in range(cursor.shape[0]):
-        cursor[c] = cell_start[c]
-    ti.loop_config(serialize=True)
+    for b in range(blocks):
+        block_offset[b + 1] += block_offset[b]
+    for c in range(cell_count):
+        cell_start[c] += block_offset[c // SCAN_BLOCK]
+        cell_fill[c] = 0
+    cell_start[cell_count] = block_offset[blocks]
     for i in range(particle_count):
         cell = cell_of[i]
-        cell_particles[cursor[cell]] = i
-        cursor[cell] += 1
+        cell_particles[cell_start[cell] + ti.atomic_add(cell_fill[cell], 1)] = i
+    for c in range(cell_count):  # insertion sort of each (short) cell
+        start, end = cell_start[c], cell_start[c + 1]
+        for k in range(start + 1, end):
+            value = cell_particles[k]
+            m = k - 1
+            while m >= start and cell_particles[m] > value:
+                cell_particles[m + 1] = cell_particles[m]
+                m -= 1
+            cell_particles[m + 1] = value
 
 
 @ti.kernel
-def build_rows(position: V1, radius: F1, ball_count: ti.i32, skin: ti.f64,
+def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
                origin: vec3, cell_size: ti.f64, dims: ivec3, cell_start: I1, cell_particles: I1,
-               old_count: I1, old_partner: I2, old_shear: V2, old_roll: V2, old_active: I2,
-               new_count: I1, new_partner: I2, new_shear: V2, new_roll: V2, new_active: I2,
-               new_force: V2, new_torque: V2, needed: I1):
+               old_count: I1, old_sv: V3, old_si: I3, new_count: I1, new_sv: V3, new_si: I3, needed: I1):
     """Fill each ball's row with partners q > i within r_i + r_q + skin.
 
     History is copied from the old row when the pair was already listed; the
     slot load starts at zero (the contact kernel fills active slots).
     needed[0] receives the largest row length asked for (overflow check).
     """
-    slots = new_partner.shape[1]
+    slots = new_si.shape[2]
+    most = 0
     for i in range(ball_count):
-        xi = position[i]
-        ri = radius[i]
+        xi = pv[0, i]
+        ri = ps[0, i]
         home = cell_coords(xi, origin, cell_size, dims)
         n = 0
         for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
@@ -149,44 +164,50 @@ def build_rows(position: V1, radius: F1, ball_count: ti.i32, skin: ti.f64,
                 flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
                 for s in range(cell_start[flat], cell_start[flat + 1]):
                     q = cell_particles[s]
-                    cutoff = ri + radius[q] + skin
-                    if q > i and (position[q] - xi).norm_sqr() < cutoff * cutoff:
+                    cutoff = ri + ps[0, q] + skin
+                    if q > i and (pv[0, q] - xi).norm_sqr() < cutoff * cutoff:
                         if n < slots:
-                            new_partner[i, n] = q
-                            new_shear[i, n] = vec3(0.0)
-                            new_roll[i, n] = vec3(0.0)
-                            new_active[i, n] = 0
-                            new_force[i, n] = vec3(0.0)
-                            new_torque[i, n] = vec3(0.0)
+                            new_si[PARTNER, i, n] = q
+                            for v in ti.static(range(4)):
+                                new_sv[v, i, n] = vec3(0.0)
+                            new_si[ACTIVE, i, n] = 0
                             for k in range(old_count[i]):
-                                if old_partner[i, k] == q:
-                                    new_shear[i, n] = old_shear[i, k]
-                                    new_roll[i, n] = old_roll[i, k]
-                                    new_active[i, n] = old_active[i, k]
+                                if old_si[PARTNER, i, k] == q:
+                                    new_sv[SHEAR, i, n] = old_sv[SHEAR, i, k]
+                                    new_sv[ROLL, i, n] = old_sv[ROLL, i, k]
+                                    new_si[ACTIVE, i, n] = old_si[ACTIVE, i, k]
                         n += 1
         new_count[i] = ti.min(n, slots)
-        ti.atomic_max(needed[0], n)
+        ti.atomic_max(most, n)
+    needed[0] = most
 
 
 @ti.kernel
-def build_reverse(count: I1, partner: I2, ball_count: ti.i32, particle_count: ti.i32,
-                  reverse_count: I1, reverse_slot: I2, needed: I1):
-    """For each particle, list the slots (i * S + k) naming it as partner, in slot order."""
-    slots = partner.shape[1]
-    capacity = reverse_slot.shape[1]
+def build_reverse(count: I1, si: I3, ball_count: ti.i32, particle_count: ti.i32, rev: I2, needed: I1):
+    """For each particle, list the slots (i * S + k) naming it as partner, in ascending slot order."""
+    width = si.shape[2]
+    capacity = rev.shape[1] - 1
     for q in range(particle_count):
-        reverse_count[q] = 0
-    ti.loop_config(serialize=True)
+        rev[q, 0] = 0
     for i in range(ball_count):
         for k in range(count[i]):
-            q = partner[i, k]
-            m = reverse_count[q]
+            q = si[PARTNER, i, k]
+            m = ti.atomic_add(rev[q, 0], 1)
             if m < capacity:
-                reverse_slot[q, m] = i * slots + k
-            reverse_count[q] = m + 1
+                rev[q, 1 + m] = i * width + k
+    most = 0
     for q in range(particle_count):
-        ti.atomic_max(needed[0], reverse_count[q])
-        reverse_count[q] = ti.min(reverse_count[q], capacity)
+        ti.atomic_max(most, rev[q, 0])
+        n = ti.min(rev[q, 0], capacity)
+        rev[q, 0] = n
+        for k in range(2, n + 1):  # insertion sort of the (short) row
+            value = rev[q, k]
+            m = k - 1
+            while m >= 1 and rev[q, m] > value:
+                rev[q, m + 1] = rev[q, m]
+                m -= 1
+            rev[q, m + 1] = value
+    needed[0] = most
 
 
 class NeighborSearch:
@@ -196,14 +217,14 @@ class NeighborSearch:
         self.particle_count = particle_count
         self.skin = skin
         self.min_cell = 2.0 * max_radius + skin  # one cell covers the largest cutoff
-        self._box = ti.ndarray(ti.f64, shape=6)
-        self._needed = ti.ndarray(ti.i32, shape=1)
+        self._box = scalars(ti.f64, 6)
+        self._needed = scalars(ti.i32, 1)
         self.grid: CellGrid | None = None
         self._spare: ContactSlots | None = None  # the previous slot set, reused as the next target
         self.rebuild_count = 0
 
-    def _layout(self, position: ti.Ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-        bounding_box(position, self.particle_count, self._box)
+    def _layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
+        bounding_box(pv, self.particle_count, self._box)
         box = self._box.to_numpy()
         if not np.all(np.isfinite(box)):
             raise FloatingPointError("particle positions are not finite")
@@ -212,28 +233,27 @@ class NeighborSearch:
         dims = np.maximum(np.floor(extent / cell_size).astype(np.int64) + 1, 1)
         return box[:3], cell_size, dims
 
-    def rebuild(self, position: ti.Ndarray, radius: ti.Ndarray, ball_count: int,
-                old: ContactSlots, reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
-        """Return a new slot set (history carried over) and its reverse list, growing as needed."""
-        origin, cell_size, dims = self._layout(position)
+    def rebuild(self, pv, ps, ball_count: int, old: ContactSlots,
+                reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
+        """Return a new slot set (history carried over) and its reverse list, growing as needed.
+
+        pv, ps: the State's packed particle vectors and scalars (positions pv[0], radii ps[0]).
+        """
+        origin, cell_size, dims = self._layout(pv)
         cell_count = int(np.prod(dims))
         if self.grid is None or self.grid.cell_count < cell_count:
             self.grid = CellGrid(self.particle_count, max(cell_count, 2 * (self.grid.cell_count if self.grid else 0)))
         grid = self.grid
-        # Unused trailing cells stay empty: dims fix how many are addressed.
         o = ti.math.vec3(*origin)
         d = ti.math.ivec3(*dims.tolist())
-        bin_particles(position, self.particle_count, o, cell_size, d, grid.cell_of, grid.cell_start,
-                      grid.cursor, grid.cell_particles)
+        bin_particles(pv, self.particle_count, cell_count, o, cell_size, d, grid.cell_of, grid.cell_start,
+                      grid.cell_fill, grid.block_offset, grid.cell_particles)
         slots = old.slots
         while True:
             new = self._spare if self._spare is not None and self._spare.slots == slots \
                 else ContactSlots(ball_count, slots)
-            self._needed.fill(0)
-            build_rows(position, radius, ball_count, self.skin, o, cell_size, d, grid.cell_start,
-                       grid.cell_particles, old.count, old.partner, old.shear, old.roll, old.active,
-                       new.count, new.partner, new.shear, new.roll, new.active, new.force, new.torque,
-                       self._needed)
+            build_rows(pv, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles,
+                       old.count, old.sv, old.si, new.count, new.sv, new.si, self._needed)
             needed = int(self._needed.to_numpy()[0])
             if needed <= slots:
                 break
@@ -247,9 +267,7 @@ class NeighborSearch:
         capacity = reverse.capacity
         while True:
             rev = reverse if capacity == reverse.capacity else ReverseList(self.particle_count, capacity)
-            self._needed.fill(0)
-            build_reverse(slots.count, slots.partner, slots.ball_count, self.particle_count, rev.count,
-                          rev.slot, self._needed)
+            build_reverse(slots.count, slots.si, slots.ball_count, self.particle_count, rev.rev, self._needed)
             needed = int(self._needed.to_numpy()[0])
             if needed <= capacity:
                 return rev

@@ -56,7 +56,7 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     b = m.ball_count
     position_all = s.position.to_numpy()[: m.particle_count]
     position = position_all[:b]
-    radius = m.radius
+    radius = s.radii()
     slots = s.slots
     active = slots.active.to_numpy()[:b] == 1
     rows, cols = np.nonzero(active)

@@ -1,12 +1,17 @@
-"""The time stepper: neighbours (when the skin is used up) -> contacts -> integrate.
+"""The time stepper: neighbours (when the skin is used up), then one fused kernel a step.
 
-Two kernel launches a step (three with rings) and no host round-trip: the rebuild check reads
-the device's displacement record only every few steps, as many as the fastest
-particle allows (it may use at most a quarter of the remaining half-skin a step
-at twice its last speed), never more than MAX_CHECK_INTERVAL.
+The step kernel (warp.sim's shape: a static Model, a State that changes, a
+Control the stages write) runs, in order: every ball's listed contacts and
+its contacts with each boundary; the gather and integration of the balls;
+each boundary's reduction and motion. Its arrays are packed (tdem.storage), so
+one launch passes about twenty ndarrays where the three kernels it replaces
+passed about fifty. There is no host
+round-trip in a step: the rebuild check reads the device's displacement
+record only every few steps, as many as the fastest particle allows (it may
+use at most a quarter of the remaining half-skin a step at twice its last
+speed), never more than MAX_CHECK_INTERVAL.
 """
 
-from __future__ import annotations
 
 import math
 
@@ -15,10 +20,52 @@ import taichi as ti
 
 from . import boundaries, contacts, integrate, neighbors
 from .config import Config
-from .model import BALL_PEBBLE, Model, build_model
-from .state import Control, State
+from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, I3, MASS, RADIUS, V1, V2, V3, W, X
+from .storage import V as VEL
+from .model import Model, build_model
+from .state import GRAVITY, RINGS_FREE, Control, State
 
 MAX_CHECK_INTERVAL = 20
+vec3 = ti.math.vec3
+
+
+@ti.kernel
+def step_kernel(law_key: ti.template(), ring_kind: ti.template(), pv: V2, ps: F2, motion: F1, count: I1, sv: V3,
+                si: I3, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
+                pebble_offset: V1, ring_mass: F1, params: F2, control: F1, ball_count: ti.i32, facet_count: ti.i32,
+                ring_count: ti.i32, pebbles_per_ring: ti.i32, ring_height: ti.f64, ring_radius: ti.f64,
+                alpha: ti.f64, dt: ti.f64):
+    """One time step of the whole model: contacts, gather and integration, boundary motion.
+
+    law_key: tdem.laws.family_laws key; ring_kind: index into boundaries.RING_KINDS.
+    Stepping is launched through Simulation.launch_step, which unpacks model, state and control.
+    """
+    for i in range(ball_count):
+        xi = pv[X, i]
+        vi = pv[VEL, i]
+        wi = pv[W, i]
+        ri = ps[RADIUS, i]
+        mi = ps[MASS, i]
+        force = vec3(0.0)
+        torque = vec3(0.0)
+        contacts.listed_contacts(law_key, params, pv, ps, count, sv, si, ball_count, dt, i, xi, vi, wi, ri, mi,
+                                 force, torque)
+        boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, facet_velocity, facet_count, dt, i, xi, vi,
+                                        wi, ri, mi, force, torque)
+        if ti.static(ring_kind == boundaries.SmoothRings.kind):
+            boundaries.SmoothRings.ball_contacts(law_key, params, rv, bv, bi, ring_mass, ring_count, ring_height,
+                                                 ring_radius, dt, i, xi, vi, wi, ri, mi, force, torque)
+        pv[BALL_FORCE, i] = force
+        pv[BALL_TORQUE, i] = torque
+    gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
+    integrate.gather_and_integrate(pv, ps, sv, rev, motion, gravity, ball_count, alpha, dt)
+    boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
+    if ti.static(ring_kind == boundaries.PebbleRings.kind):
+        boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
+                                       pebbles_per_ring, control[RINGS_FREE], alpha, dt)
+    if ti.static(ring_kind == boundaries.SmoothRings.kind):
+        boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control[RINGS_FREE],
+                                       alpha, dt)
 
 
 class Simulation:
@@ -28,8 +75,11 @@ class Simulation:
         self.model = model
         self.state = state
         self.control = control
-        self.search = neighbors.NeighborSearch(model.particle_count, float(model.radius.max()), model.skin)
-        self._facet_load = ti.Vector.ndarray(3, ti.f64, shape=max(model.facet_count, 1))
+        self.search = neighbors.NeighborSearch(model.particle_count, float(state.radii().max()), model.skin)
+        self._servo_out = ti.ndarray(ti.f64, shape=3)
+        rings = model.rings
+        self._ring_scalars = (model.ring_count, model.pebbles_per_ring, rings.height if rings else 1.0,
+                              rings.inner_radius if rings else 0.0)
 
     @property
     def time(self) -> float:
@@ -39,8 +89,8 @@ class Simulation:
     def rebuild(self) -> None:
         """Rebuild the neighbour list now, carrying contact history across."""
         s, m = self.state, self.model
-        s.slots, s.reverse = self.search.rebuild(s.position, m.d_radius, m.ball_count, s.slots, s.reverse)
-        integrate.copy_vec3(s.position, s.reference_position, m.particle_count)
+        s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse)
+        integrate.copy_positions(s.pv, m.particle_count)
         s.needs_rebuild = False
 
     def _check_neighbors(self) -> None:
@@ -66,61 +116,30 @@ class Simulation:
         for _ in range(count):
             if s.steps_to_check <= 0 or s.needs_rebuild:
                 self._check_neighbors()
-            self.launch_contacts()
-            self.launch_integration()
+            self.launch_step()
             s.steps_to_check -= 1
             s.step += 1
 
-    # Thin launchers: unpack model, state and control into each kernel's arguments.
-
-    def launch_contacts(self) -> None:
-        """Ball-ball, ball-pebble, ball-facet (and smooth-ring) loads of this step."""
-        s, m, c = self.state, self.model, self.control
-        slots = s.slots
-        contacts.compute_contacts(
-            s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_body, m.d_family_params,
-            m.ball_count, slots.count, slots.partner, slots.shear, slots.roll, slots.active,
-            slots.force, slots.torque, m.facet_count, s.facet_point, m.d_facet_normal,
-            c.d_facet_velocity, s.facet_shear, s.facet_roll, s.facet_active, s.facet_force,
-            s.ball_force, s.ball_torque, m.dt)
-        if m.rings is not None and m.rings.smooth:  # adds the ring faces' loads before the gather
-            boundaries.smooth_ring_step(
-                s.position, s.velocity, s.spin, m.d_radius, m.d_mass, m.d_family_params, BALL_PEBBLE,
-                m.ball_count, m.rings.count, m.rings.height, m.rings.inner_radius, s.ring_position,
-                s.ring_velocity, m.d_ring_mass, s.ring_force, s.ring_contact, s.ring_shear, s.ring_roll,
-                s.ring_active, s.ring_contact_force, s.ball_force, s.ball_torque, s.ring_block_force,
-                int(c.rings_free), m.local_damping, m.dt)
-
-    def launch_integration(self) -> None:
-        """Gather loads per ball, integrate balls and facets, then move pebble rings."""
-        s, m, c = self.state, self.model, self.control
-        slots = s.slots
-        integrate.gather_and_integrate(
-            s.position, s.velocity, s.spin, m.d_mass, m.d_inertia, m.ball_count, s.ball_force,
-            s.ball_torque, slots.force, slots.torque, s.reverse.count, s.reverse.slot,
-            c.gravity, m.local_damping, m.dt, s.net_force, s.reference_position, s.motion,
-            m.facet_count, s.facet_point, c.d_facet_velocity)
-        if m.rings is not None and not m.rings.smooth:
-            boundaries.advance_rings(
-                s.position, s.velocity, slots.force, s.reverse.count, s.reverse.slot, m.ball_count,
-                m.rings.count, len(m.rings.pebble_ring) // m.rings.count, m.d_pebble_offset,
-                s.ring_position, s.ring_velocity, m.d_ring_mass, s.ring_force, int(c.rings_free),
-                m.local_damping, m.dt, s.reference_position, s.motion)
+    def launch_step(self) -> None:
+        """One launch of the step kernel with the current lists (the thin launcher: model, state and
+        control unpacked into the kernel's arguments; what tools/bench.py times)."""
+        m, s, c = self.model, self.state, self.control
+        planes, rings, slots = s.planes, s.rings, s.slots
+        ring_count, per_ring, height, inner = self._ring_scalars
+        step_kernel(m.law_key, rings.kind, s.pv, s.ps, s.motion, slots.count, slots.sv, slots.si, s.reverse.rev,
+                    planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
+                    m.pebble_offset, m.ring_mass, c.params, c.values, m.ball_count, m.facet_count, ring_count,
+                    per_ring, height, inner, m.local_damping, m.dt)
 
     def scale_ball_radii(self, factor: float) -> None:
         """Grow (or shrink) every ball by ``factor`` and zero velocities (radius expansion)."""
-        m, s = self.model, self.state
-        integrate.scale_radii_and_calm(m.d_radius, m.d_mass, m.d_inertia, m.ball_count, factor,
-                                       s.velocity, s.spin)
-        p = m.particle_count
-        m.radius, m.mass, m.inertia = (a.to_numpy()[:p] for a in (m.d_radius, m.d_mass, m.d_inertia))
-        self.search.min_cell = 2.0 * float(m.radius.max()) + m.skin
-        s.needs_rebuild = True
+        integrate.scale_radii_and_calm(self.state.pv, self.state.ps, self.model.ball_count, factor)
+        self.search.min_cell = 2.0 * float(self.state.radii().max()) + self.model.skin
+        self.state.needs_rebuild = True
 
     def set_friction(self, family_params: np.ndarray) -> None:
-        """Replace the contact-family table (e.g. frictionless radius expansion), (3, 7) f64."""
-        self.model.family_params = np.array(family_params, np.float64)
-        self.model.d_family_params.from_numpy(self.model.family_params)
+        """Replace the active contact-family table (e.g. frictionless radius expansion), (3, 7) f64."""
+        self.control.family_params = family_params
 
     def unbalanced_force_ratio(self) -> float:
         """Mean |unbalanced force| over mean |contact force| (PFC mech.ratio.avg analogue) [-]."""
@@ -140,53 +159,62 @@ class Simulation:
 
     def facet_loads(self) -> np.ndarray:
         """(F, 3) f64 force the balls exert on each facet [N], from the last step."""
-        m = self.model
-        contacts.facet_loads(self.state.facet_force, m.ball_count, m.facet_count, self._facet_load)
-        return self._facet_load.to_numpy()[: m.facet_count]
+        planes = self.state.planes
+        boundaries.plane_loads(planes.fv, self.model.ball_count, self.model.facet_count, planes.block_load,
+                               planes.load)
+        return planes.load.to_numpy()[: self.model.facet_count]
+
+    def cap_state(self, cap: int, other_cap: int, emod: float) -> tuple[float, float, float]:
+        """(z load of the balls on facet ``cap`` [N], summed normal stiffness pi E r of its contacts [N/m],
+        z distance from ``other_cap`` [m]) in one launch and one read-back."""
+        planes = self.state.planes
+        boundaries.cap_state(planes.fv, planes.fa, planes.fg, self.state.ps, self.model.ball_count, cap, other_cap,
+                             emod, planes.block_load, self._servo_out)
+        load, stiffness, height = self._servo_out.to_numpy()
+        return float(load), float(stiffness), float(height)
 
     def restore(self, arrays: dict[str, np.ndarray]) -> None:
         """Load a state exported by State.to_arrays and continue from it exactly."""
         self.state.load_arrays(arrays)
         self.state.reverse = self.search.reverse_for(self.state.slots, self.state.reverse)
+        self.search.min_cell = 2.0 * float(self.state.radii().max()) + self.model.skin
 
     def export_arrays(self) -> dict[str, np.ndarray]:
-        """Everything a checkpoint needs, as exact numpy copies: the state, the radii, masses and
-        inertias generation grew, the active family table and the control the stages set."""
-        m, c = self.model, self.control
+        """Everything a checkpoint needs, as exact numpy copies: the state (with the radii, masses
+        and inertias generation grew), the active family table and the control the stages set."""
+        c = self.control
         out = self.state.to_arrays()
-        out.update(model_radius=m.radius.copy(), model_mass=m.mass.copy(), model_inertia=m.inertia.copy(),
-                   model_family_params=m.family_params.copy(), control_facet_velocity=c.facet_velocity.copy(),
+        out.update(control_family_params=c.family_params, control_facet_velocity=c.facet_velocity.copy(),
                    control_gravity=np.array(c.gravity, np.float64),
                    control_rings_free=np.array([int(c.rings_free)], np.int64))
         return out
 
     def import_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Continue exactly from ``export_arrays`` output (of a simulation of the same model shape)."""
-        m, c = self.model, self.control
-        p = m.particle_count
-        for name in ("radius", "mass", "inertia"):
-            values = np.array(arrays[f"model_{name}"], np.float64)
-            setattr(m, name, values)
-            device = getattr(m, f"d_{name}")
-            padded = np.zeros(device.shape, np.float64)
-            padded[:p] = values
-            device.from_numpy(padded)
-        self.search.min_cell = 2.0 * float(m.radius.max()) + m.skin
-        self.set_friction(arrays["model_family_params"])
-        c.facet_velocity = np.array(arrays["control_facet_velocity"], np.float64).reshape(-1, 3)
-        c.d_facet_velocity.from_numpy(np.pad(c.facet_velocity, ((0, c.d_facet_velocity.shape[0] - len(c.facet_velocity)), (0, 0))))
+        c = self.control
+        c.family_params = arrays["control_family_params"]
+        for index, velocity in enumerate(np.asarray(arrays["control_facet_velocity"]).reshape(-1, 3)):
+            c.set_facet_velocity(index, velocity)
         c.gravity = tuple(float(g) for g in arrays["control_gravity"])
         c.rings_free = bool(arrays["control_rings_free"][0])
         self.restore(arrays)
+
+
+def make_simulation(model: Model, position: np.ndarray, velocity: np.ndarray, spin: np.ndarray,
+                    facet_point: np.ndarray, facet_velocity: np.ndarray, *, gravity=(0.0, 0.0, 0.0),
+                    rings_free: bool = True) -> Simulation:
+    """A simulation of ``model`` from initial arrays; the control starts with the model's Table 1."""
+    state = State(model, position, velocity, spin, facet_point)
+    control = Control(facet_velocity, gravity=gravity, rings_free=rings_free, family_params=model.family_params)
+    return Simulation(model, state, control)
 
 
 def from_config(config: Config) -> Simulation:
     """A simulation of the config's explicitly listed balls and facets."""
     balls = config.balls
     model = build_model(config, np.array([b.radius for b in balls]), np.array([b.density for b in balls]))
-    state = State(model, np.array([b.position for b in balls]), np.array([b.velocity for b in balls]),
-                  np.array([b.angular_velocity for b in balls]),
-                  np.array([f.point for f in config.facets]).reshape(-1, 3))
-    control = Control(np.array([f.velocity for f in config.facets]).reshape(-1, 3),
-                      gravity=tuple(config.simulation.gravity))
-    return Simulation(model, state, control)
+    return make_simulation(model, np.array([b.position for b in balls]), np.array([b.velocity for b in balls]),
+                           np.array([b.angular_velocity for b in balls]),
+                           np.array([f.point for f in config.facets]).reshape(-1, 3),
+                           np.array([f.velocity for f in config.facets]).reshape(-1, 3),
+                           gravity=tuple(config.simulation.gravity))

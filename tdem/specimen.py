@@ -17,8 +17,7 @@ from . import generate, grading
 from .boundaries import RingGeometry, ring_stack
 from .config import Config
 from .model import build_model, default_skin
-from .simulation import Simulation
-from .state import Control, State
+from .simulation import Simulation, make_simulation
 
 CAP_BOTTOM, CAP_TOP = 0, 1
 CAP_NAMES = ("cap_bottom", "cap_top")
@@ -79,9 +78,7 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     zeros = np.zeros_like(all_position)
     points = np.vstack([[[0.0, 0.0, 0.0], [0.0, 0.0, spec.mould_height]],
                         np.array([f.point for f in config.facets]).reshape(-1, 3)])
-    state = State(model, all_position, zeros, zeros, points)
     velocities = np.vstack([np.zeros((2, 3)), np.array([f.velocity for f in config.facets]).reshape(-1, 3)])
-    control = Control(velocities, gravity=(0.0, 0.0, 0.0), rings_free=False)
-    sim = Simulation(model, state, control)
+    sim = make_simulation(model, all_position, zeros, zeros, points, velocities, rings_free=False)
     return sim, Specimen(radius=radius, area=math.pi * radius**2, mould_height=spec.mould_height,
                          target_radius=target_radius, initial_scale=scale, rings=rings)

@@ -60,7 +60,6 @@ class Run:
     stage_start_position: np.ndarray | None = None
     stage_seconds: list = field(default_factory=list)
     stage_steps: list = field(default_factory=list)
-    servo_buffer: object = None  # (3,) f64 device array cap_state writes into
 
 
 class Stage:
@@ -117,10 +116,6 @@ def run_stages(run: Run, stages: list) -> None:
     """Run each stage to completion, recording every stage.record_every steps."""
     sim = run.sim
     run.stages = stages
-    if run.servo_buffer is None:
-        import taichi as ti
-
-        run.servo_buffer = ti.ndarray(ti.f64, shape=3)
     for index, stage in enumerate(stages):
         run.stage_index = index
         wall_start = time.perf_counter()
@@ -164,7 +159,7 @@ def escaped(run: Run) -> str | None:
     sim, rings = run.sim, run.specimen.rings
     b = sim.model.ball_count
     x = sim.state.position.to_numpy()[:b]
-    r = sim.model.radius[:b]
+    r = sim.state.radii()[:b]
     caps = sim.state.facet_point.to_numpy()
     ring_xy = sim.state.ring_position.to_numpy()[: rings.count, :2]
     ring = np.clip(np.floor(x[:, 2] / rings.height).astype(int), 0, rings.count - 1)
@@ -187,9 +182,7 @@ def cap_state(run: Run) -> tuple[float, float, float]:
     """(vertical stress on the top cap [Pa], height [m], summed top-cap contact stiffness [N/m])."""
     sim = run.sim
     emod = float(sim.model.family_params[BALL_FACET, laws.EMOD])
-    boundaries.cap_state(sim.state.facet_force, sim.state.facet_active, sim.model.d_radius, sim.model.ball_count,
-                         CAP_TOP, CAP_BOTTOM, emod, sim.state.facet_point, run.servo_buffer)
-    load, stiffness, height = run.servo_buffer.to_numpy()
+    load, stiffness, height = sim.cap_state(CAP_TOP, CAP_BOTTOM, emod)
     return float(load / run.specimen.area), float(height), float(stiffness)
 
 
@@ -219,8 +212,9 @@ def max_overlap_ratio(sim: Simulation) -> float:
         return 0.0
     partner = s.slots.partner.to_numpy()[:b][rows, cols]
     pos = s.position.to_numpy()
-    overlap = m.radius[rows] + m.radius[partner] - np.linalg.norm(pos[partner] - pos[rows], axis=1)
-    return float(np.max(overlap / np.minimum(m.radius[rows], m.radius[partner])))
+    radius = s.radii()
+    overlap = radius[rows] + radius[partner] - np.linalg.norm(pos[partner] - pos[rows], axis=1)
+    return float(np.max(overlap / np.minimum(radius[rows], radius[partner])))
 
 
 class GenerateStage(Stage):
@@ -233,7 +227,7 @@ class GenerateStage(Stage):
         self.factor = (1.0 / run.specimen.initial_scale) ** (1.0 / self.config.increments)
         # Frictionless expansion (PFC4 practice): friction would jam the packing
         # far looser than the target porosity; working values return at the end.
-        self.working_params = run.sim.model.family_params.copy()
+        self.working_params = run.sim.control.family_params
         params = self.working_params.copy()
         params[:, laws.FRIC] *= self.config.friction_factor
         params[:, laws.RR_FRIC] *= self.config.friction_factor

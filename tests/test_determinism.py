@@ -165,7 +165,7 @@ def test_export_import_arrays_carries_radii_family_table_and_control():
     stage = stages.build_stages(cfg)[0]
     stage.setup(run)
     sim.scale_ball_radii(1.05)
-    sim.set_friction(sim.model.family_params * 0.5)
+    sim.set_friction(sim.control.family_params * 0.5)
     sim.control.set_facet_velocity(0, np.array([0.0, 0.0, -0.01]))
     sim.control.gravity = (0.0, 0.0, -1.0)
     sim.step(50)

@@ -66,7 +66,7 @@ class Log:
     def stage_end(self, run, stage_index):
         self.rows[-1]["end"] = True
         if run.stage_names[stage_index] == "generate":
-            run.generated_radius = run.sim.model.radius[: run.sim.model.ball_count].copy()
+            run.generated_radius = run.sim.state.radii()[: run.sim.model.ball_count].copy()
             run.generated_height = float(np.diff(run.sim.state.facet_point.to_numpy()[[CAP_BOTTOM, CAP_TOP], 2])[0])
             run.generated_overlap = stages.max_overlap_ratio(run.sim)
         if run.stage_names[stage_index] == "consolidate":

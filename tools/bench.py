@@ -62,8 +62,7 @@ def main() -> None:
 
     from tdem import config, generate, runtime
     from tdem.model import build_model
-    from tdem.simulation import Simulation
-    from tdem.state import Control, State
+    from tdem.simulation import make_simulation
 
     runtime.init(args.arch, threads=args.threads)
     import taichi as ti
@@ -80,9 +79,8 @@ def main() -> None:
     scale = generate.initial_scale(radius, domain)
     position = generate.place_on_lattice(radius, domain, scale, rng)
     model = build_model(cfg, radius * scale, np.full(args.n, 2650.0))
-    state = State(model, position, np.zeros_like(position), np.zeros_like(position),
-                  np.array([f.point for f in cfg.facets]))
-    sim = Simulation(model, state, Control(np.zeros((6, 3)), gravity=tuple(model.gravity)))
+    sim = make_simulation(model, position, np.zeros_like(position), np.zeros_like(position),
+                          np.array([f.point for f in cfg.facets]), np.zeros((6, 3)), gravity=tuple(model.gravity))
 
     t0 = time.perf_counter()
     sim.step(1)
@@ -117,19 +115,23 @@ def main() -> None:
         ti.sync()
         return (time.perf_counter() - start) / reps * 1e3
 
-    contact_ms = timed(sim.launch_contacts)
     state_copy = sim.state.to_arrays()
-    integrate_ms = timed(sim.launch_integration)
+    kernel_ms = timed(sim.launch_step)
     rebuild_ms = timed(sim.rebuild)
     sim.restore(state_copy)
+    import resource
+
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     step_ms = wall / args.steps * 1e3
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}")
     print(f"balls: {n}, box {box * 1e3:.1f} mm, slots/ball {sim.state.slots.slots}, contacts per particle {contacts_pp:.2f}")
     print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s")
     print(f"per step {step_ms:.3f} ms over {args.steps} steps, {rebuilds} rebuilds")
-    print(f"  contact kernel {contact_ms:.3f} ms, gather+integrate {integrate_ms:.3f} ms, "
+    print(f"  step kernel (one launch: contacts, gather, integration, boundaries) {kernel_ms:.3f} ms, "
           f"one rebuild {rebuild_ms:.3f} ms (amortised {rebuild_ms * rebuilds / args.steps:.3f} ms/step)")
+    print(f"peak resident memory: {peak_rss_mb:.0f} MB ({peak_rss_mb / n * 1e6 / 1024:.2f} GB per million balls, "
+          f"Taichi runtime included)")
     print(f"particle-steps/s: {n * args.steps / wall:.3e}  (N={n}, contacts/particle={contacts_pp:.2f}, "
           f"arch={args.arch})")
 

@@ -1,0 +1,88 @@
+"""Device storage: a few packed Taichi ndarrays instead of one array per quantity.
+
+A kernel launch on the CPU backend costs about 7 us for every ndarray
+argument (Taichi checks and sets each one from Python), and a vector-valued
+scalar argument about 30 us, so the solver packs related quantities into one
+ndarray with the quantity as the leading index (``pv[X, i]`` is ball i's
+position) and passes control values through a small f64 array. Kernels over
+ndarrays compile once per process (and are kept by Taichi's offline cache
+across processes) whatever the scene size, unlike kernels specialised on
+fields, which recompile for every new set of fields.
+
+``View`` gives host code one quantity of a packed array with the ndarray
+interface it used before (``to_numpy``, ``from_numpy``, ``fill``, ``shape``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import taichi as ti
+
+vec3 = ti.math.vec3
+
+# Leading index of State.pv (vec3, one row per particle quantity) and State.ps (f64).
+X, V, W, REF, BALL_FORCE, BALL_TORQUE, NET_FORCE = range(7)
+RADIUS, MASS, INERTIA = range(3)
+V1 = ti.types.ndarray(dtype=vec3, ndim=1)
+V2 = ti.types.ndarray(dtype=vec3, ndim=2)
+V3 = ti.types.ndarray(dtype=vec3, ndim=3)
+F1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+F2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
+I1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+I2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+I3 = ti.types.ndarray(dtype=ti.i32, ndim=3)
+
+
+def vectors(*shape: int) -> ti.Ndarray:
+    """A zeroed vec3 f64 ndarray (every extent at least 1)."""
+    arr = ti.Vector.ndarray(3, ti.f64, shape=tuple(max(int(n), 1) for n in shape))
+    arr.fill(0.0)
+    return arr
+
+
+def scalars(dtype, *shape: int) -> ti.Ndarray:
+    """A zeroed scalar ndarray (every extent at least 1)."""
+    arr = ti.ndarray(dtype, shape=tuple(max(int(n), 1) for n in shape))
+    arr.fill(0)
+    return arr
+
+
+class View:
+    """One quantity of a packed ndarray: ``array[row]`` (leading index), ``array[:, cols]``, or the whole array."""
+
+    def __init__(self, array: ti.Ndarray, row: int | None = None, cols: slice | int | None = None):
+        self.array = array
+        self.row = row
+        self.cols = cols
+
+    def _index(self):
+        if self.row is not None:
+            return self.row
+        return Ellipsis if self.cols is None else (slice(None), self.cols)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return np.empty(self.array.shape, np.int8)[self._index()].shape
+
+    def to_numpy(self) -> np.ndarray:
+        return np.ascontiguousarray(self.array.to_numpy()[self._index()])
+
+    def from_numpy(self, values: np.ndarray) -> None:
+        whole = self.array.to_numpy()
+        whole[self._index()] = values
+        self.array.from_numpy(whole)
+
+    def fill(self, value) -> None:
+        whole = self.array.to_numpy()
+        whole[self._index()] = value
+        self.array.from_numpy(whole)
+
+
+def load(target: ti.Ndarray, values: np.ndarray, row: int | None = None) -> None:
+    """Copy ``values`` into the leading entries of ``target`` (or of its ``row``); the rest is kept."""
+    whole = target.to_numpy()
+    part = whole if row is None else whole[row]
+    values = np.asarray(values)
+    if values.size:
+        part[tuple(slice(0, n) for n in values.shape)] = values
+    target.from_numpy(whole)
