@@ -124,8 +124,8 @@ def ring_velocity_step(force: vec3, velocity: vec3, mass: ti.f64, free: ti.f64, 
 class Planes:
     """Infinite planes (the caps and any listed facets), translating with the control's velocity.
 
-    fg: (2, F) vec3 [POINT] current point [m], [NORMAL] unit normal into the domain.
-    fv: (3, B, F) vec3 [SHEAR], [ROLL] history, [FORCE] force on the ball [N];
+    fg: (F, 2) vec3 [POINT] current point [m], [NORMAL] unit normal into the domain.
+    fv: (B, F, 3) vec3 [SHEAR], [ROLL] history, [FORCE] force on the ball [N];
     fa: (B, F) i32 1 while in contact. Piece 1 is the plane, piece 2 the ball,
     so the normal is the plane's; family BALL_FACET.
     """
@@ -135,14 +135,14 @@ class Planes:
     def __init__(self, model, points: np.ndarray):
         b, f = model.ball_count, model.facet_count
         self.count = f
-        self.fg = vectors(2, f)
-        self.fv = vectors(3, b, f)
+        self.fg = vectors(f, 2)
+        self.fv = vectors(b, f, 3)
         self.fa = scalars(ti.i32, b, f)
         self.block_load = vectors((b + BLOCK - 1) // BLOCK, f)
         self.load = vectors(f)
-        geometry = np.zeros((2, max(f, 1), 3))
-        geometry[POINT, :f] = np.asarray(points, np.float64).reshape(-1, 3)[:f]
-        geometry[NORMAL, :f] = model.facet_normal
+        geometry = np.zeros((max(f, 1), 2, 3))
+        geometry[:f, POINT] = np.asarray(points, np.float64).reshape(-1, 3)[:f]
+        geometry[:f, NORMAL] = model.facet_normal
         self.fg.from_numpy(geometry)
 
 
@@ -156,18 +156,18 @@ class Planes:
                       dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
                       force: ti.template(), torque: ti.template()):
         for f in range(facet_count):
-            normal = fg[NORMAL, f]
-            overlap = ri - (xi - fg[POINT, f]).dot(normal)
+            normal = fg[f, NORMAL]
+            overlap = ri - (xi - fg[f, POINT]).dot(normal)
             was_active = fa[i, f]
             if overlap > 0.0 or was_active == 1:
                 arm = -(ri - 0.5 * overlap) * normal
                 rel_velocity = vi + wi.cross(arm) - facet_velocity[f]
                 r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_FACET]), params, BALL_FACET, -1.0, ri, -1.0, mi, overlap, normal, rel_velocity, wi,
-                                  0.5 * wi, fv[SHEAR, i, f], fv[ROLL, i, f], was_active, dt)
-                fv[SHEAR, i, f] = r.shear_spring
-                fv[ROLL, i, f] = r.roll_moment
+                                  0.5 * wi, fv[i, f, SHEAR], fv[i, f, ROLL], was_active, dt)
+                fv[i, f, SHEAR] = r.shear_spring
+                fv[i, f, ROLL] = r.roll_moment
                 fa[i, f] = 1 if overlap > 0.0 else 0
-                fv[FORCE, i, f] = r.force
+                fv[i, f, FORCE] = r.force
                 force += r.force
                 torque += arm.cross(r.force) + r.moment
 
@@ -176,7 +176,7 @@ class Planes:
     def advance(fg: V2, facet_velocity: V1, facet_count: ti.i32, dt: ti.f64):
         ti.loop_config(serialize=True)
         for f in range(facet_count):
-            fg[POINT, f] += facet_velocity[f] * dt
+            fg[f, POINT] += facet_velocity[f] * dt
 
 
 @ti.kernel
@@ -189,7 +189,7 @@ def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: V2,
         f = pair % facet_count
         partial = vec3(0.0)
         for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
-            partial -= fv[FORCE, i, f]
+            partial -= fv[i, f, FORCE]
         block_load[block, f] = partial
     for f in range(facet_count):
         total = vec3(0.0)
@@ -214,7 +214,7 @@ def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, ball_count: ti.i32, cap: ti.i32, o
         stiffness = 0.0
         for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
             if fa[i, cap] == 1:
-                load -= fv[FORCE, i, cap][2]
+                load -= fv[i, cap, FORCE][2]
                 stiffness += math.pi * emod * ps[RADIUS, i]
         block_load[block, 0] = vec3(load, stiffness, 0.0)
     total_load = 0.0
@@ -225,13 +225,13 @@ def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, ball_count: ti.i32, cap: ti.i32, o
         total_stiffness += block_load[block, 0][1]
     out[0] = total_load
     out[1] = total_stiffness
-    out[2] = fg[POINT, cap][2] - fg[POINT, other_cap][2]
+    out[2] = fg[cap, POINT][2] - fg[other_cap, POINT][2]
 
 
 class Rings:
-    """What every ring kind holds: rv (3, R) vec3 [POSITION] centre [m], [VELOCITY] [m/s],
+    """What every ring kind holds: rv (R, 3) vec3 [POSITION] centre [m], [VELOCITY] [m/s],
     [LOAD] the balls' resultant load [N]; and, for smooth rings only, per-ball contact arrays
-    bv (3, B) vec3 [SHEAR, ROLL, FORCE on the ball], bi (2, B) i32 [RING, ACTIVE] and a block
+    bv (B, 3) vec3 [SHEAR, ROLL, FORCE on the ball], bi (B, 2) i32 [RING, ACTIVE] and a block
     scratch (nb, R). A kind without rings keeps one-entry arrays (the step kernel's signature
     is the same for all)."""
 
@@ -242,13 +242,13 @@ class Rings:
         rings = model.rings
         count = rings.count if rings is not None else 0
         b = model.ball_count if per_ball else 0
-        self.rv = vectors(3, count)
-        self.bv = vectors(3, b)
-        self.bi = scalars(ti.i32, 2, b)
+        self.rv = vectors(count, 3)
+        self.bv = vectors(b, 3)
+        self.bi = scalars(ti.i32, b, 2)
         self.block = vectors(((b + BLOCK - 1) // BLOCK) if b else 1, count)
         if rings is not None:
-            centre = np.zeros((3, count, 3))
-            centre[POSITION, :, 2] = rings.z_center
+            centre = np.zeros((count, 3, 3))
+            centre[:, POSITION, 2] = rings.z_center
             self.rv.from_numpy(centre)
 
 
@@ -276,25 +276,25 @@ class PebbleRings(Rings):
     @ti.func
     def advance(pv: V2, rv: V2, sv: V3, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
                 ring_count: ti.i32, per_ring: ti.i32, rings_free: ti.f64, alpha: ti.f64, dt: ti.f64):
-        width = sv.shape[2]
+        width = sv.shape[1]
         for r in range(ring_count):
             force = vec3(0.0)
             for p in range(r * per_ring, (r + 1) * per_ring):
                 q = ball_count + p
                 for k in range(rev[q, 0]):
                     flat = rev[q, 1 + k]
-                    force += sv[SLOT_FORCE, flat // width, flat % width]
-            rv[LOAD, r] = force
-            v = ring_velocity_step(force, rv[VELOCITY, r], ring_mass[r], rings_free, alpha, dt)
-            rv[VELOCITY, r] = v
-            rv[POSITION, r] += v * dt
+                    force += sv[flat // width, flat % width, SLOT_FORCE]
+            rv[r, LOAD] = force
+            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], rings_free, alpha, dt)
+            rv[r, VELOCITY] = v
+            rv[r, POSITION] += v * dt
         max_displacement_sq = 0.0
         for p in range(ring_count * per_ring):
             q = ball_count + p
             r = p // per_ring
-            x = rv[POSITION, r] + pebble_offset[p]
+            x = rv[r, POSITION] + pebble_offset[p]
             pv[X, q] = x
-            pv[VEL, q] = rv[VELOCITY, r]
+            pv[VEL, q] = rv[r, VELOCITY]
             ti.atomic_max(max_displacement_sq, (x - pv[REF, q]).norm_sqr())
         motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
 
@@ -314,7 +314,7 @@ class SmoothRings(Rings):
     def __init__(self, model):
         super().__init__(model, per_ball=True)
         whole = self.bi.to_numpy()
-        whole[RING] = -1
+        whole[:, RING] = -1
         self.bi.from_numpy(whole)
 
 
@@ -329,28 +329,28 @@ class SmoothRings(Rings):
                       height: ti.f64, inner_radius: ti.f64, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3,
                       ri: ti.f64, mi: ti.f64, force: ti.template(), torque: ti.template()):
         k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(xi[2] / height), ti.i32)))
-        if bi[RING, i] != k:  # moved to another ring: a new contact surface
-            bi[RING, i] = k
-            bv[SHEAR, i] = vec3(0.0)
-            bv[ROLL, i] = vec3(0.0)
-            bi[ACTIVE, i] = 0
-            bv[FORCE, i] = vec3(0.0)
-        planar = vec3(xi[0] - rv[POSITION, k][0], xi[1] - rv[POSITION, k][1], 0.0)
+        if bi[i, RING] != k:  # moved to another ring: a new contact surface
+            bi[i, RING] = k
+            bv[i, SHEAR] = vec3(0.0)
+            bv[i, ROLL] = vec3(0.0)
+            bi[i, ACTIVE] = 0
+            bv[i, FORCE] = vec3(0.0)
+        planar = vec3(xi[0] - rv[k, POSITION][0], xi[1] - rv[k, POSITION][1], 0.0)
         rho = planar.norm()
         overlap = ri + rho - inner_radius
         if rho <= 0.0:
             overlap = -1.0
-        was_active = bi[ACTIVE, i]
+        was_active = bi[i, ACTIVE]
         if overlap > 0.0 or was_active == 1:
             outward = planar / ti.max(rho, 1e-300)
             arm = (ri - 0.5 * overlap) * outward
-            rel_velocity = vi + wi.cross(arm) - rv[VELOCITY, k]
+            rel_velocity = vi + wi.cross(arm) - rv[k, VELOCITY]
             r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_PEBBLE]), params, BALL_PEBBLE, -1.0, ri, ring_mass[k], mi, overlap, -outward, rel_velocity,
-                              wi, 0.5 * wi, bv[SHEAR, i], bv[ROLL, i], was_active, dt)
-            bv[SHEAR, i] = r.shear_spring
-            bv[ROLL, i] = r.roll_moment
-            bi[ACTIVE, i] = 1 if overlap > 0.0 else 0
-            bv[FORCE, i] = r.force
+                              wi, 0.5 * wi, bv[i, SHEAR], bv[i, ROLL], was_active, dt)
+            bv[i, SHEAR] = r.shear_spring
+            bv[i, ROLL] = r.roll_moment
+            bi[i, ACTIVE] = 1 if overlap > 0.0 else 0
+            bv[i, FORCE] = r.force
             force += r.force
             torque += arm.cross(r.force) + r.moment
 
@@ -364,17 +364,17 @@ class SmoothRings(Rings):
             r = pair % ring_count
             partial = vec3(0.0)
             for i in range(b * BLOCK, ti.min(ball_count, (b + 1) * BLOCK)):
-                if bi[RING, i] == r:
-                    partial -= bv[FORCE, i]
+                if bi[i, RING] == r:
+                    partial -= bv[i, FORCE]
             block[b, r] = partial
         for r in range(ring_count):
             force = vec3(0.0)
             for b in range(blocks):
                 force += block[b, r]
-            rv[LOAD, r] = force
-            v = ring_velocity_step(force, rv[VELOCITY, r], ring_mass[r], rings_free, alpha, dt)
-            rv[VELOCITY, r] = v
-            rv[POSITION, r] += v * dt
+            rv[r, LOAD] = force
+            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], rings_free, alpha, dt)
+            rv[r, VELOCITY] = v
+            rv[r, POSITION] += v * dt
 
 
 RING_KINDS = (NoRings, PebbleRings, SmoothRings)

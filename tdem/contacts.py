@@ -26,17 +26,19 @@ def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I
                     force: ti.template(), torque: ti.template()):
     """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i."""
     for k in range(count[i]):
-        j = si[PARTNER, i, k]
+        j = si[i, k, PARTNER]
         xj = pv[X, j]
         branch = xj - xi
-        distance = branch.norm()
         rj = ps[RADIUS, j]
-        overlap = ri + rj - distance
-        was_active = si[ACTIVE, i, k]
-        if overlap > 0.0 or was_active == 1:
+        reach = ri + rj
+        was_active = si[i, k, ACTIVE]
+        # Most listed pairs are apart: decide that on squares, without a root.
+        if branch.norm_sqr() < reach * reach or was_active == 1:
+            distance = branch.norm()
+            overlap = reach - distance
             normal = vec3(0.0, 0.0, 1.0)
             if distance > 0.0:
-                normal = branch / distance
+                normal = branch * (1.0 / distance)
             point = xi + (ri - 0.5 * overlap) * normal  # PFC: mid-overlap
             arm_i = point - xi
             arm_j = point - xj
@@ -49,18 +51,18 @@ def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I
                                    roll_moment=vec3(0.0), normal_spring=0.0, sliding=0)
             if ti.static(laws.one_listed_law(law_key)):  # one inlined copy of the law serves both
                 r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_BALL]), params, family, ri, rj, mi, ps[MASS, j],
-                                  overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[SHEAR, i, k],
-                                  sv[ROLL, i, k], was_active, dt)
+                                  overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[i, k, SHEAR],
+                                  sv[i, k, ROLL], was_active, dt)
             else:
                 for f in ti.static((BALL_BALL, BALL_PEBBLE)):
                     if family == f:
                         r = laws.evaluate(ti.static(laws.family_laws(law_key)[f]), params, f, ri, rj, mi, ps[MASS, j],
-                                          overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[SHEAR, i, k],
-                                          sv[ROLL, i, k], was_active, dt)
-            sv[SHEAR, i, k] = r.shear_spring
-            sv[ROLL, i, k] = r.roll_moment
-            si[ACTIVE, i, k] = 1 if overlap > 0.0 else 0
-            sv[FORCE, i, k] = r.force
-            sv[TORQUE, i, k] = arm_j.cross(r.force) + r.moment
+                                          overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[i, k, SHEAR],
+                                          sv[i, k, ROLL], was_active, dt)
+            sv[i, k, SHEAR] = r.shear_spring
+            sv[i, k, ROLL] = r.roll_moment
+            si[i, k, ACTIVE] = 1 if overlap > 0.0 else 0
+            sv[i, k, FORCE] = r.force
+            sv[i, k, TORQUE] = arm_j.cross(r.force) + r.moment
             force -= r.force
             torque -= arm_i.cross(r.force) + r.moment

@@ -30,7 +30,7 @@ def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, gravity: v
     motion[0] <- max displacement since the last rebuild [m] (rebuild trigger),
     motion[1] <- max speed [m/s] seen since it was last reset.
     """
-    width = sv.shape[2]
+    width = sv.shape[1]
     # Kernel-scope maxima: Taichi keeps a thread-local copy per worker (no
     # contended atomics), and a max does not depend on order.
     max_displacement_sq = 0.0
@@ -40,8 +40,8 @@ def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, gravity: v
         torque = pv[BALL_TORQUE, j]
         for k in range(rev[j, 0]):
             flat = rev[j, 1 + k]
-            force += sv[FORCE, flat // width, flat % width]
-            torque += sv[TORQUE, flat // width, flat % width]
+            force += sv[flat // width, flat % width, FORCE]
+            torque += sv[flat // width, flat % width, TORQUE]
         mass = ps[MASS, j]
         force += mass * gravity
         pv[NET_FORCE, j] = force

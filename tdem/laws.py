@@ -47,6 +47,24 @@ FAMILY_NAMES = ("ball_ball", "ball_facet", "ball_pebble")
 # Family parameter columns of Model.family_params (one row per contact family).
 EMOD, KRATIO, FRIC, RR_FRIC, DP_NRATIO, DP_SRATIO, DP_MODE = range(7)
 FAMILY_PARAM_COUNT = 7
+# Columns the device table adds, derived once from the above (with_derived): they
+# save a root and a division per contact and step.
+INV_KRATIO, SQRT_INV_KRATIO = 7, 8
+DEVICE_PARAM_COUNT = 9
+
+
+def with_derived(params):
+    """The (families, FAMILY_PARAM_COUNT) table with the derived columns the kernels read appended."""
+    import numpy as np
+
+    params = np.asarray(params, np.float64)
+    out = np.zeros((params.shape[0], DEVICE_PARAM_COUNT))
+    out[:, :FAMILY_PARAM_COUNT] = params[:, :FAMILY_PARAM_COUNT]
+    kratio = params[:, KRATIO]
+    safe = np.where(kratio > 0.0, kratio, 1.0)
+    out[:, INV_KRATIO] = np.where(kratio > 0.0, 1.0 / safe, 0.0)
+    out[:, SQRT_INV_KRATIO] = np.sqrt(out[:, INV_KRATIO])
+    return out
 
 
 @ti.func
@@ -55,28 +73,29 @@ def rrlinear_constants(params: ti.template(), family: ti.i32, radius_1: ti.f64, 
     """Deformability method and rrlinear constants for one pair.
 
     ``radius_1 <= 0`` marks piece 1 as a facet (zero curvature) and
-    ``mass_1 <= 0`` as infinitely heavy. pfc_formulas.md section 2:
+    ``mass_1 <= 0`` as infinitely heavy. ``params`` is a with_derived table. pfc_formulas.md section 2:
     kn = pi E r_min^2 / L with L the sum of the curved radii; ks = kn/kratio;
     section 1: c = 2 beta sqrt(m_c k), kr = ks Rbar^2, limit mu_r Rbar F_n.
     """
     emod = params[family, EMOD]
     r_min = radius_2
-    length = radius_2
+    inv_length = 1.0 / radius_2
     rbar = radius_2
     if radius_1 > 0.0:
         r_min = ti.min(radius_1, radius_2)
-        length = radius_1 + radius_2
-        rbar = radius_1 * radius_2 / (radius_1 + radius_2)
+        inv_length = 1.0 / (radius_1 + radius_2)
+        rbar = radius_1 * radius_2 * inv_length
     m_c = mass_2
     if mass_1 > 0.0:
         m_c = mass_1 * mass_2 / (mass_1 + mass_2)
-    kn = math.pi * emod * r_min * r_min / length
-    ks = kn / params[family, KRATIO]
+    kn = math.pi * emod * r_min * r_min * inv_length
+    ks = kn * params[family, INV_KRATIO]
+    root_mk = ti.sqrt(m_c * kn)  # sqrt(m_c ks) = sqrt(m_c kn) sqrt(1/kratio)
     return ContactConstants(
         kn=kn,
         ks=ks,
-        cn=2.0 * params[family, DP_NRATIO] * ti.sqrt(m_c * kn),
-        cs=2.0 * params[family, DP_SRATIO] * ti.sqrt(m_c * ks),
+        cn=2.0 * params[family, DP_NRATIO] * root_mk,
+        cs=2.0 * params[family, DP_SRATIO] * root_mk * params[family, SQRT_INV_KRATIO],
         fric=params[family, FRIC],
         kr=ks * rbar * rbar,
         rr_limit=params[family, RR_FRIC] * rbar,
@@ -93,13 +112,14 @@ def carry_into_plane(stored: vec3, normal: vec3, twist_angle: ti.f64) -> vec3:
     approximates the first, a small rotation by ``twist_angle`` about the normal
     the second (the rigid-rotation update of PFC / Yade ScGeom).
     """
-    magnitude = stored.norm()
-    carried = stored - stored.dot(normal) * normal
-    carried = carried + twist_angle * normal.cross(carried)
-    carried_norm = carried.norm()
     result = vec3(0.0)
-    if carried_norm > 0.0:
-        result = carried * (magnitude / carried_norm)
+    magnitude_sq = stored.norm_sqr()
+    if magnitude_sq > 0.0:  # one square root and one division (a new contact has none to carry)
+        carried = stored - stored.dot(normal) * normal
+        carried = carried + twist_angle * normal.cross(carried)
+        carried_sq = carried.norm_sqr()
+        if carried_sq > 0.0:
+            result = carried * ti.sqrt(magnitude_sq / carried_sq)
     return result
 
 
@@ -128,10 +148,10 @@ def coulomb_tangential(c: ContactConstants, normal: vec3, shear_velocity: vec3, 
     shear_spring -= c.ks * shear_velocity * dt * active_fraction
     sliding = 0
     shear_limit = c.fric * normal_spring
-    shear_norm = shear_spring.norm()
-    if shear_norm > shear_limit:
+    shear_sq = shear_spring.norm_sqr()
+    if shear_sq > shear_limit * shear_limit:  # squares first: the root only when sliding
         sliding = 1
-        shear_spring *= shear_limit / shear_norm
+        shear_spring *= shear_limit / ti.sqrt(shear_sq)
     shear_damping = -c.cs * shear_velocity
     if sliding == 1 and c.dp_mode >= 2:
         shear_damping = vec3(0.0)
@@ -147,9 +167,9 @@ def linear_rolling(c: ContactConstants, normal: vec3, rel_spin: vec3, normal_spr
     roll_moment = carry_into_plane(roll_old, normal, twist_angle)
     roll_moment -= c.kr * bend
     roll_limit = c.rr_limit * normal_spring
-    roll_norm = roll_moment.norm()
-    if roll_norm > roll_limit:
-        roll_moment *= roll_limit / roll_norm
+    roll_sq = roll_moment.norm_sqr()
+    if roll_sq > roll_limit * roll_limit:
+        roll_moment *= roll_limit / ti.sqrt(roll_sq)
     return roll_moment
 
 

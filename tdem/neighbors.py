@@ -23,7 +23,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .storage import F1, F2, I1, I2, I3, V2, V3, View, scalars, vectors
+from .storage import RADIUS, F1, F2, I1, I2, I3, V2, V3, X, View, scalars, vectors
 
 vec3 = ti.math.vec3
 ivec3 = ti.math.ivec3
@@ -31,7 +31,7 @@ ivec3 = ti.math.ivec3
 MAX_CELLS_PER_AXIS = 256
 SCAN_BLOCK = 512  # cells per block of the prefix sum
 
-# Leading index of ContactSlots.sv (vec3) and ContactSlots.si (i32).
+# Last index of ContactSlots.sv (vec3) and ContactSlots.si (i32).
 SHEAR, ROLL, FORCE, TORQUE = range(4)
 PARTNER, ACTIVE = range(2)
 
@@ -40,9 +40,9 @@ class ContactSlots:
     """Per-ball slot arrays of one neighbour list, packed.
 
     count: (B,) i32 partners in each row.
-    sv: (4, B, S) vec3 f64: [SHEAR] linear shear force [N], [ROLL] rolling moment
+    sv: (B, S, 4) vec3 f64: [SHEAR] linear shear force [N], [ROLL] rolling moment
     [N m], [FORCE] contact force on the partner [N], [TORQUE] moment on the
-    partner about its centre [N m]. si: (2, B, S) i32: [PARTNER] particle index,
+    partner about its centre [N m]. si: (B, S, 2) i32: [PARTNER] particle index,
     [ACTIVE] 1 while in contact. The attributes named after each quantity are
     host views (shear, roll, force, torque, partner, active).
     """
@@ -53,10 +53,16 @@ class ContactSlots:
         self.ball_count = ball_count
         self.slots = slots
         self.count = scalars(ti.i32, ball_count)
-        self.sv = vectors(4, ball_count, slots)
-        self.si = scalars(ti.i32, 2, ball_count, slots)
+        self.sv = vectors(ball_count, slots, 4)
+        self.si = scalars(ti.i32, ball_count, slots, 2)
         self.shear, self.roll, self.force, self.torque = (View(self.sv, k) for k in range(4))
         self.partner, self.active = View(self.si, PARTNER), View(self.si, ACTIVE)
+
+    def live(self) -> np.ndarray:
+        """(B, S) bool: listed (k < count) and in contact. Entries past a row's count are left over
+        from an earlier list (the slot sets are reused) and are not part of the state."""
+        listed = self.count.to_numpy()[: self.ball_count, None] > np.arange(self.slots)
+        return listed & (self.active.to_numpy()[: self.ball_count] == 1)
 
 
 class ReverseList:
@@ -84,14 +90,14 @@ class CellGrid:
 
 @ti.kernel
 def bounding_box(pv: V2, particle_count: ti.i32, box: F1):
-    """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres (pv[0] = positions)."""
+    """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres (pv[X, :])."""
     for c in ti.static(range(3)):
         box[c] = 1e300
         box[3 + c] = -1e300
     for i in range(particle_count):
         for c in ti.static(range(3)):
-            ti.atomic_min(box[c], pv[0, i][c])
-            ti.atomic_max(box[3 + c], pv[0, i][c])
+            ti.atomic_min(box[c], pv[X, i][c])
+            ti.atomic_max(box[3 + c], pv[X, i][c])
 
 
 @ti.func
@@ -107,7 +113,7 @@ def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: ve
     for c in range(cell_count):
         cell_fill[c] = 0
     for i in range(particle_count):
-        cell = cell_coords(pv[0, i], origin, cell_size, dims)
+        cell = cell_coords(pv[X, i], origin, cell_size, dims)
         flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
         cell_of[i] = flat
         ti.atomic_add(cell_fill[flat], 1)
@@ -151,11 +157,11 @@ def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
     slot load starts at zero (the contact kernel fills active slots).
     needed[0] receives the largest row length asked for (overflow check).
     """
-    slots = new_si.shape[2]
+    slots = new_si.shape[1]
     most = 0
     for i in range(ball_count):
-        xi = pv[0, i]
-        ri = ps[0, i]
+        xi = pv[X, i]
+        ri = ps[RADIUS, i]
         home = cell_coords(xi, origin, cell_size, dims)
         n = 0
         for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
@@ -164,18 +170,18 @@ def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
                 flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
                 for s in range(cell_start[flat], cell_start[flat + 1]):
                     q = cell_particles[s]
-                    cutoff = ri + ps[0, q] + skin
-                    if q > i and (pv[0, q] - xi).norm_sqr() < cutoff * cutoff:
+                    cutoff = ri + ps[RADIUS, q] + skin
+                    if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
                         if n < slots:
-                            new_si[PARTNER, i, n] = q
+                            new_si[i, n, PARTNER] = q
                             for v in ti.static(range(4)):
-                                new_sv[v, i, n] = vec3(0.0)
-                            new_si[ACTIVE, i, n] = 0
+                                new_sv[i, n, v] = vec3(0.0)
+                            new_si[i, n, ACTIVE] = 0
                             for k in range(old_count[i]):
-                                if old_si[PARTNER, i, k] == q:
-                                    new_sv[SHEAR, i, n] = old_sv[SHEAR, i, k]
-                                    new_sv[ROLL, i, n] = old_sv[ROLL, i, k]
-                                    new_si[ACTIVE, i, n] = old_si[ACTIVE, i, k]
+                                if old_si[i, k, PARTNER] == q:
+                                    new_sv[i, n, SHEAR] = old_sv[i, k, SHEAR]
+                                    new_sv[i, n, ROLL] = old_sv[i, k, ROLL]
+                                    new_si[i, n, ACTIVE] = old_si[i, k, ACTIVE]
                         n += 1
         new_count[i] = ti.min(n, slots)
         ti.atomic_max(most, n)
@@ -185,13 +191,13 @@ def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
 @ti.kernel
 def build_reverse(count: I1, si: I3, ball_count: ti.i32, particle_count: ti.i32, rev: I2, needed: I1):
     """For each particle, list the slots (i * S + k) naming it as partner, in ascending slot order."""
-    width = si.shape[2]
+    width = si.shape[1]
     capacity = rev.shape[1] - 1
     for q in range(particle_count):
         rev[q, 0] = 0
     for i in range(ball_count):
         for k in range(count[i]):
-            q = si[PARTNER, i, k]
+            q = si[i, k, PARTNER]
             m = ti.atomic_add(rev[q, 0], 1)
             if m < capacity:
                 rev[q, 1 + m] = i * width + k
@@ -237,7 +243,7 @@ class NeighborSearch:
                 reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
         """Return a new slot set (history carried over) and its reverse list, growing as needed.
 
-        pv, ps: the State's packed particle vectors and scalars (positions pv[0], radii ps[0]).
+        pv, ps: the State's packed particle vectors and scalars (positions pv[X, :], radii ps[RADIUS, :]).
         """
         origin, cell_size, dims = self._layout(pv)
         cell_count = int(np.prod(dims))

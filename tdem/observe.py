@@ -58,7 +58,7 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     position = position_all[:b]
     radius = s.radii()
     slots = s.slots
-    active = slots.active.to_numpy()[:b] == 1
+    active = slots.live()
     rows, cols = np.nonzero(active)
     partner = slots.partner.to_numpy()[:b][rows, cols]
     force = slots.force.to_numpy()[:b][rows, cols]

@@ -146,7 +146,7 @@ class Simulation:
         b = self.model.ball_count
         net = np.linalg.norm(self.state.net_force.to_numpy()[:b], axis=1).mean()
         slots = self.state.slots
-        active = slots.active.to_numpy()[:b] == 1
+        active = slots.live()
         forces = [np.linalg.norm(slots.force.to_numpy()[:b][active], axis=1)]
         facet_active = self.state.facet_active.to_numpy()[:b] == 1
         forces.append(np.linalg.norm(self.state.facet_force.to_numpy()[:b][facet_active], axis=1))
@@ -155,7 +155,7 @@ class Simulation:
 
     def contact_count(self) -> int:
         """Active ball-ball and ball-pebble contacts."""
-        return int((self.state.slots.active.to_numpy()[: self.model.ball_count] == 1).sum())
+        return int(self.state.slots.live().sum())
 
     def facet_loads(self) -> np.ndarray:
         """(F, 3) f64 force the balls exert on each facet [N], from the last step."""

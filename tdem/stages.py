@@ -206,7 +206,7 @@ def max_overlap_ratio(sim: Simulation) -> float:
     """Largest contact overlap / smaller radius over ball contacts [-]."""
     m, s = sim.model, sim.state
     b = m.ball_count
-    active = s.slots.active.to_numpy()[:b] == 1
+    active = s.slots.live()
     rows, cols = np.nonzero(active)
     if not len(rows):
         return 0.0

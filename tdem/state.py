@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import taichi as ti
 
-from . import storage
+from . import laws, storage
 from .boundaries import boundaries_for
 from .storage import (BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X, View,
                      scalars, vectors)
@@ -24,11 +24,11 @@ GRAVITY, RINGS_FREE = 0, 3
 class State:
     """Positions, velocities, spins, sizes and contact history of one run.
 
-    pv: (7, P) vec3 f64: [X] position [m], [V] velocity (mid-step) [m/s], [W]
+    pv: (P, 7) vec3 f64: [X] position [m], [V] velocity (mid-step) [m/s], [W]
     spin [rad/s], [REF] position at the last neighbour rebuild, [BALL_FORCE],
     [BALL_TORQUE] the contact loop's ball-side sums, [NET_FORCE] the last
     undamped resultant incl. gravity [N] (balls only).
-    ps: (3, P) f64: [RADIUS] [m], [MASS] [kg], [INERTIA] [kg m^2], current values
+    ps: (P, 3) f64: [RADIUS] [m], [MASS] [kg], [INERTIA] [kg m^2], current values
     (radius expansion grows them).
     motion: (2,) f64 max displacement since rebuild, max speed since last check.
     slots: the ball-ball/ball-pebble contact list; reverse: its partner index
@@ -63,7 +63,7 @@ class State:
         ps[:, :p] = [model.initial_radius, model.initial_mass, model.initial_inertia]
         self.ps.from_numpy(ps)
         for name, (array, row) in self.VIEWS.items():
-            setattr(self, name, View(getattr(self, array), row))
+            setattr(self, name, View(getattr(self, array), row=row))
         self.boundaries = boundaries_for(model, facet_point)
         self.planes = self.boundaries[0]
         self.rings = self.boundaries[1] if len(self.boundaries) > 1 else None
@@ -97,7 +97,7 @@ class State:
         for boundary in self.boundaries:
             for key, view in boundary.views().items():
                 view.from_numpy(arrays[key])
-        slots = ContactSlots(self.slots.ball_count, arrays["slots_partner"].shape[1])
+        slots = ContactSlots(self.slots.ball_count, arrays["slots_partner"].shape[1])  # (B, S)
         for name in self.SLOT_ARRAYS:
             getattr(slots, name).from_numpy(arrays[f"slots_{name}"])
         self.slots = slots
@@ -109,7 +109,8 @@ class Control:
     """What stages set, mirrored on the device: facet velocities (F, 3) [m/s], gravity (3,) [m/s^2],
     whether rings may move, and the active contact-family table (3, 7) (e.g. frictionless expansion).
 
-    Device arrays: facet_velocity_d (F,) vec3, values (4,) f64 (GRAVITY.., RINGS_FREE), params (3, 7) f64.
+    Device arrays: facet_velocity_d (F,) vec3, values (4,) f64 (GRAVITY.., RINGS_FREE), params (3, 9) f64
+    (the table with tdem.laws.with_derived columns).
     """
 
     def __init__(self, facet_velocity: np.ndarray, gravity=(0.0, 0.0, 0.0), rings_free: bool = True,
@@ -117,7 +118,7 @@ class Control:
         self.facet_velocity = np.asarray(facet_velocity, np.float64).reshape(-1, 3).copy()
         self.facet_velocity_d = vectors(len(self.facet_velocity))
         self.values = scalars(ti.f64, 4)
-        self.params = scalars(ti.f64, 3, 7)
+        self.params = scalars(ti.f64, 3, laws.DEVICE_PARAM_COUNT)
         self._values = np.zeros(4)
         self.gravity = gravity
         self.rings_free = rings_free
@@ -152,5 +153,5 @@ class Control:
 
     @family_params.setter
     def family_params(self, value: np.ndarray) -> None:
-        self._family_params = np.array(value, np.float64).reshape(3, 7)
-        self.params.from_numpy(self._family_params)
+        self._family_params = np.array(value, np.float64).reshape(3, laws.FAMILY_PARAM_COUNT)
+        self.params.from_numpy(laws.with_derived(self._family_params))

@@ -3,8 +3,9 @@
 A kernel launch on the CPU backend costs about 7 us for every ndarray
 argument (Taichi checks and sets each one from Python), and a vector-valued
 scalar argument about 30 us, so the solver packs related quantities into one
-ndarray with the quantity as the leading index (``pv[X, i]`` is ball i's
-position) and passes control values through a small f64 array. Kernels over
+ndarray with the quantity as the last index (``pv[i, X]`` is ball i's
+position; what one particle or slot needs sits together in memory) and
+passes control values through a small f64 array. Kernels over
 ndarrays compile once per process (and are kept by Taichi's offline cache
 across processes) whatever the scene size, unlike kernels specialised on
 fields, which recompile for every new set of fields.
@@ -20,7 +21,7 @@ import taichi as ti
 
 vec3 = ti.math.vec3
 
-# Leading index of State.pv (vec3, one row per particle quantity) and State.ps (f64).
+# Last index of State.pv (vec3, one column per particle quantity) and State.ps (f64).
 X, V, W, REF, BALL_FORCE, BALL_TORQUE, NET_FORCE = range(7)
 RADIUS, MASS, INERTIA = range(3)
 V1 = ti.types.ndarray(dtype=vec3, ndim=1)
@@ -48,16 +49,22 @@ def scalars(dtype, *shape: int) -> ti.Ndarray:
 
 
 class View:
-    """One quantity of a packed ndarray: ``array[row]`` (leading index), ``array[:, cols]``, or the whole array."""
+    """One quantity of a packed ndarray: the entries whose last index (before a vector's
+    components) is ``column``, ``array[:, cols]``, or the whole array."""
 
-    def __init__(self, array: ti.Ndarray, row: int | None = None, cols: slice | int | None = None):
+    def __init__(self, array: ti.Ndarray, column: int | None = None, cols: slice | int | None = None, *,
+                 row: int | None = None):
         self.array = array
         self.row = row
+        self.column = column
         self.cols = cols
+        self._vector = isinstance(array, ti.lang.matrix.VectorNdarray)
 
     def _index(self):
         if self.row is not None:
             return self.row
+        if self.column is not None:
+            return (Ellipsis, self.column, slice(None)) if self._vector else (Ellipsis, self.column)
         return Ellipsis if self.cols is None else (slice(None), self.cols)
 
     @property

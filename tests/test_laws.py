@@ -71,6 +71,7 @@ def evaluate(*, family=0, r1=R1, r2=R2, m1=M1, m2=M2, overlap=1.0e-6, normal=NOR
     params = np.zeros((3, laws.FAMILY_PARAM_COUNT))
     params[family, [laws.EMOD, laws.KRATIO, laws.FRIC, laws.RR_FRIC, laws.DP_NRATIO, laws.DP_SRATIO,
                     laws.DP_MODE]] = [emod, kratio, fric, rr_fric, dp_nratio, dp_sratio, dp_mode]
+    params = laws.with_derived(params)
     d_params = ti.ndarray(ti.f64, shape=params.shape)
     d_params.from_numpy(params)
     inp = np.zeros(N_IN)
