@@ -1,20 +1,43 @@
-"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem render RUN_DIR``.
+"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem config``, ``tdem render RUN_DIR``.
 
-Exit codes (design.md output contract): 0 success, 2 bad config (the message
-names the key), 1 a run that failed (the message names stage, step and cause),
-130 interrupted (Ctrl-C; results so far are kept).
+Exit codes (scripts can trust them):
+  0    done
+  1    the run failed (physics: non-finite state, balls escaped, a stage out of
+       budget or stalled); the message names stage, step, cause and value
+  2    bad input of any kind: config (the message names the key), decoding,
+       flags, output folder, --resume / --from folders, render inputs
+  3    an internal error: one line on screen, the traceback in RUN_DIR/error.log
+  130  SIGINT, 143 SIGTERM, 129 SIGHUP: stopped cleanly (record, snapshot,
+       checkpoint); the message gives the command that resumes the run
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
+import tempfile
+import traceback
 from importlib import resources
 from pathlib import Path
 
 from .config import ConfigError, effective_toml, load, load_text
+from .interrupts import Interrupted, Interrupts
+from .runner import BadInput
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_CONFIG, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_BAD_CONFIG = EXIT_BAD_INPUT
+MAX_RESOLUTION = 16384
+
+_hung_sinks = False  # a sink's close timed out: entry() ends the process without waiting for its thread
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises instead of exiting, so every message goes through main's one exit path."""
+
+    def error(self, message):
+        raise BadInput(f"{self.prog}: {message}")
 
 
 def default_config_text() -> str:
@@ -22,101 +45,27 @@ def default_config_text() -> str:
     return resources.files("tdem").joinpath("default.toml").read_text()
 
 
-def _viz_sinks(config, args: argparse.Namespace, out: Path, spec, recorder) -> list:
-    """rerun and PNG-frame sinks; command-line flags override the config's [viz]."""
-    from .sinks import VizSink
-
-    viz = config.viz
-    sinks = []
-    mode = args.rerun[0] if args.rerun else viz.rerun
-    url = args.rerun[1] if args.rerun and len(args.rerun) > 1 else (viz.rerun_url or None)
-    color_by = args.color_by or viz.color_by
-    if mode != "none":
-        from .viz.rerun_log import RerunLogger
-
-        logger = RerunLogger(out, mode=mode, url=url, port=args.rerun_port or viz.rerun_port, color_by=color_by,
-                             forces=args.forces or viz.forces, specimen_radius=spec.radius,
-                             specimen_height=spec.mould_height)
-        print(f"tdem: rerun {logger.mode} -> {logger.path}" + (f", viewer URL {logger.url}" if logger.url else ""),
-              file=sys.stderr)
-        sinks.append(VizSink(logger, recorder, args.log_every or viz.log_every))
-    frame_every = args.frame_every if args.frame_every is not None else viz.frame_every
-    if frame_every:
-        from .viz.frames import FrameWriter
-
-        # Frames colour by a per-particle field; "stage" colouring is rerun's only.
-        frame_color = color_by if color_by in ("displacement", "velocity") else "displacement"
-        frames = FrameWriter(out, every=1, resolution=tuple(viz.resolution), color_by=frame_color)
-        sinks.append(VizSink(frames, recorder, frame_every))
-    return sinks
-
-
-def _run(args: argparse.Namespace) -> int:
-    try:
-        config = _load_config(args)
-    except ConfigError as err:
-        print(f"tdem: {err}", file=sys.stderr)
-        return EXIT_BAD_CONFIG
-
-    from . import io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
-    from .model import critical_timestep
-
-    arch = runtime.init(config.simulation.arch)
-    out = Path(args.out)
-    stage_list = stages.build_stages(config)
-    names = tuple(s.name for s in stage_list)
-    writer = io.ResultsWriter(out / "results.h5", config_text=effective_toml(config), arch=arch, stage_names=names)
-    sinks: list = [sink_types.ProgressSink()]
-    if config.specimen is not None:
-        try:
-            sim, spec = specimen.build_specimen(config)
-        except ValueError as err:  # e.g. more balls than the mould can hold
-            print(f"tdem: invalid config:\n  specimen: {err}", file=sys.stderr)
-            writer.close()
-            return EXIT_BAD_CONFIG
-        recorder = sink_types.Recorder()
-        sinks.append(sink_types.SeriesSink(writer, recorder, config.output.snapshot_every))
-        sinks += _viz_sinks(config, args, out, spec, recorder)
-    else:
-        sim, spec = simulation.from_config(config), None
-        if config.output.trajectory:
-            sinks.append(sink_types.TrajectorySink(writer))
-    # sqrt(m/k) grows with the radius: judge the specimen at its final size.
-    critical = critical_timestep(sim.model) / (spec.initial_scale if spec is not None else 1.0)
-    if config.simulation.dt > 0.5 * critical:
-        print(f"tdem: warning: simulation.dt = {config.simulation.dt:g} s is above half the critical time step "
-              f"{critical:.3g} s of the smallest ball on its stiffest contact; expect an unstable run",
-              file=sys.stderr)
-    run = stages.Run(sim=sim, sinks=sinks, stage_names=names, config=config, specimen=spec)
-    try:
-        stages.run_stages(run, stage_list)
-    except stages.RunFailed as err:
-        print(f"tdem: run failed: {err}", file=sys.stderr)
-        print(f"tdem: results up to the failure are in {out / 'results.h5'}", file=sys.stderr)
-        return EXIT_FAILED
-    except KeyboardInterrupt:
-        print(f"\ntdem: interrupted in stage {names[run.stage_index]!r} at step {sim.state.step}; "
-              f"results so far are in {out / 'results.h5'}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    finally:
-        for sink in sinks:
-            sink.close()
-        writer.close()
-    print(f"tdem: done, {sim.state.step} steps; results in {out / 'results.h5'}")
-    return EXIT_OK
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="tdem", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="tdem", description=__doc__.splitlines()[0],
+                     epilog="exit codes: 0 done, 1 run failed, 2 bad input, 3 internal error, "
+                            "130/143/129 SIGINT/SIGTERM/SIGHUP", formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="run a config (no config: the embedded quick case)")
     run.add_argument("config", nargs="?", help="TOML config file")
     run.add_argument("--out", default="runs/latest", help="output directory (default runs/latest)")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config value, e.g. --set contact.ball_ball.fric=0.5")
+    run.add_argument("--overwrite", action="store_true",
+                     help="replace an earlier run in --out (its files only; never a folder a live run uses)")
+    run.add_argument("--resume", metavar="RUN_DIR",
+                     help="continue RUN_DIR from its latest checkpoint, appending to its results.h5")
+    run.add_argument("--from", dest="from_dir", metavar="RUN_DIR",
+                     help="start from the state at the end of --stage NAME of another run (same specimen)")
+    run.add_argument("--stage", metavar="NAME", help="with --from: the stage whose end state to start from")
+    run.add_argument("--force", action="store_true", help="run even with a time step above the safe fraction")
     run.add_argument("--rerun", nargs="+", metavar=("MODE", "URL"),
                      help="rerun logging: 'save' (DIR/tdem.rrd), 'serve' (gRPC on 127.0.0.1, also saves) "
-                          "or 'connect URL' (falls back to saving if nothing listens)")
+                          "or 'connect URL' (falls back to saving if nothing answers)")
     run.add_argument("--rerun-port", type=int, help="port for --rerun serve (default viz.rerun_port)")
     run.add_argument("--log-every", type=int, help="steps between rerun logs (default viz.log_every)")
     run.add_argument("--frame-every", type=int, help="steps between PNG frames in DIR/frames, 0 none "
@@ -134,16 +83,127 @@ def main(argv: list[str] | None = None) -> int:
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view")
     render.add_argument("--fps", type=float, default=5.0)
     render.add_argument("--resolution", default="1280x720", help="WIDTHxHEIGHT")
-    args = parser.parse_args(argv)
-    if args.command == "run":
-        if args.rerun and (args.rerun[0] not in ("save", "serve", "connect")
-                           or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
-            print("tdem: --rerun: expected 'save', 'serve' or 'connect URL'", file=sys.stderr)
-            return EXIT_BAD_CONFIG
-        return _run(args)
-    if args.command == "config":
-        return _show_config(args)
-    return _render(args)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``tdem`` command; returns its exit code and never lets a traceback reach the screen."""
+    global _hung_sinks
+    interrupts = Interrupts().install()
+    context: dict = {"lock": None, "dir": None}
+    try:
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit as done:  # --help, --version
+            return int(done.code or 0) if not isinstance(done.code, str) else EXIT_BAD_INPUT
+        if args.command == "run":
+            return _run(args, interrupts, context)
+        if args.command == "config":
+            return _show_config(args)
+        context["dir"] = args.run_dir
+        return _render(args)
+    except Interrupted as stop:
+        print(f"\ntdem: {stop} received during start-up; nothing was written", file=sys.stderr)
+        return stop.code
+    except KeyboardInterrupt:
+        print("\ntdem: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except ConfigError as err:
+        print(f"tdem: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as err:  # noqa: BLE001 - the one place internal errors are reported
+        from .rundir import OutputError
+
+        if isinstance(err, (BadInput, OutputError)):
+            print(f"tdem: {err}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        return _internal_error(err, context)
+    finally:
+        lock = context.get("lock")
+        if lock is not None:
+            lock.release()
+        interrupts.restore()
+
+
+def _internal_error(err: BaseException, context: dict) -> int:
+    """One line on screen; the traceback in RUN_DIR/error.log (a temporary file when no folder is ours)."""
+    text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
+    lock = context.get("lock")
+    folder = Path(lock.path.parent) if lock is not None else (Path(context["dir"]) if context.get("dir") else None)
+    path = None
+    if folder is not None:
+        try:
+            path = folder / "error.log"
+            with open(path, "a") as f:
+                f.write(text)
+        except OSError:
+            path = None
+    if path is None:
+        try:
+            fd, name = tempfile.mkstemp(prefix="tdem-error-", suffix=".log")
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            path = Path(name)
+        except OSError:
+            path = None
+    where = f"traceback in {path}" if path else "no traceback file could be written"
+    message = str(err).splitlines()[0] if str(err) else ""
+    print(f"tdem: internal error: {type(err).__name__}: {message} ({where})", file=sys.stderr)
+    return EXIT_INTERNAL
+
+
+def entry() -> None:
+    """Console script: main(), then exit without waiting for a sink thread that never finished closing."""
+    code = main()
+    if _hung_sinks:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+def _positive(name: str, value, *, allow_zero: bool = False, upper: int | None = None) -> None:
+    if value is None:
+        return
+    if value < 0 or (value == 0 and not allow_zero) or (upper is not None and value > upper):
+        bound = f"between {0 if allow_zero else 1} and {upper}" if upper else ("0 or more" if allow_zero
+                                                                            else "a positive integer")
+        raise BadInput(f"{name}: must be {bound}, got {value}")
+
+
+def _check_run_flags(args: argparse.Namespace) -> None:
+    if args.rerun and (args.rerun[0] not in ("save", "serve", "connect")
+                       or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
+        raise BadInput("--rerun: expected 'save', 'serve' or 'connect URL'")
+    _positive("--rerun-port", args.rerun_port, upper=65535)
+    _positive("--log-every", args.log_every)
+    _positive("--frame-every", args.frame_every, allow_zero=True)
+    if args.resume and (args.config or args.set or args.from_dir or args.overwrite):
+        raise BadInput("--resume RUN_DIR continues that run with its own config: give no CONFIG, --set, "
+                       "--from or --overwrite with it")
+    if args.stage and not args.from_dir:
+        raise BadInput("--stage goes with --from RUN_DIR")
+    if args.from_dir and not args.stage:
+        raise BadInput("--from RUN_DIR needs --stage NAME (the stage whose end state to start from)")
+    for name in ("out", "resume", "from_dir", "config"):
+        value = getattr(args, name)
+        if value is not None and "\x00" in value:
+            raise BadInput(f"--{name.replace('_', '-')}: the path contains a NUL byte")
+
+
+def _run(args: argparse.Namespace, interrupts: Interrupts, context: dict) -> int:
+    global _hung_sinks
+    from .runner import Options, execute
+
+    _check_run_flags(args)
+    config = None if args.resume else _load_config(args)
+    out = Path(args.resume or args.out)
+    options = Options(out=out, overwrite=args.overwrite, force=args.force, resume=bool(args.resume),
+                      from_dir=Path(args.from_dir) if args.from_dir else None, from_stage=args.stage,
+                      viz_args=args)
+    outcome = execute(config, options, interrupts, context)
+    _hung_sinks = _hung_sinks or outcome.hung_sinks
+    return outcome.code
 
 
 def _load_config(args: argparse.Namespace):
@@ -154,25 +214,58 @@ def _load_config(args: argparse.Namespace):
 
 
 def _show_config(args: argparse.Namespace) -> int:
-    try:
-        config = _load_config(args)
-    except ConfigError as err:
-        print(f"tdem: {err}", file=sys.stderr)
-        return EXIT_BAD_CONFIG
+    config = _load_config(args)
     sys.stdout.write(effective_toml(config))
     return EXIT_OK
 
 
+def _check_render_input(results: Path) -> None:
+    """Every snapshot of results.h5 must read as a frame (BadInput naming the problem otherwise)."""
+    import h5py
+
+    from .viz.frames import frame_from_snapshot, snapshot_steps
+
+    if not results.is_file():
+        raise BadInput(f"render: no results.h5 in {results.parent}")
+    try:
+        h5 = h5py.File(results, "r", locking=False)
+    except OSError as err:
+        size = results.stat().st_size
+        state = "empty" if size == 0 else "not a readable HDF5 file (truncated or corrupt?)"
+        raise BadInput(f"render: {results} is {state}: {err}") from None
+    with h5:
+        try:
+            steps = snapshot_steps(h5)
+        except (ValueError, TypeError, OSError, KeyError) as err:
+            raise BadInput(f"render: {results}: /snapshots cannot be read ({err})") from None
+        if not steps:
+            raise BadInput(f"render: {results} has no /snapshots to render")
+        for step in steps:
+            try:
+                frame = frame_from_snapshot(h5, step)
+            except (KeyError, ValueError, TypeError, IndexError, OSError, AttributeError) as err:
+                raise BadInput(f"render: {results}: snapshot {step} is damaged or incomplete "
+                               f"({type(err).__name__}: {err})") from None
+            if frame.particle_count == 0:
+                raise BadInput(f"render: {results}: snapshot {step} has no balls")
+
+
 def _render(args: argparse.Namespace) -> int:
-    results = Path(args.run_dir) / "results.h5"
-    if not results.exists():
-        print(f"tdem: render: no results.h5 in {args.run_dir}", file=sys.stderr)
-        return EXIT_BAD_CONFIG
+    from .rundir import check_writable
+
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise BadInput(f"render --fps: must be a positive number, got {args.fps}")
     try:
         width, height = (int(v) for v in args.resolution.lower().split("x"))
     except ValueError:
-        print(f"tdem: render --resolution: expected WIDTHxHEIGHT, got {args.resolution!r}", file=sys.stderr)
-        return EXIT_BAD_CONFIG
+        raise BadInput(f"render --resolution: expected WIDTHxHEIGHT, got {args.resolution!r}") from None
+    if not (16 <= width <= MAX_RESOLUTION and 16 <= height <= MAX_RESOLUTION):
+        raise BadInput(f"render --resolution: each side must be 16 to {MAX_RESOLUTION} px, got {width}x{height}")
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise BadInput(f"render: {run_dir} is not a folder")
+    _check_render_input(run_dir / "results.h5")
+    check_writable(run_dir / "frames")
     from . import runtime
     from .viz.frames import VIEWS, render_run
 
@@ -186,4 +279,4 @@ def _render(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

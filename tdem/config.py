@@ -133,6 +133,8 @@ class GenerateStage:
     overlap_tolerance: float = _f(0.02, gt=0.0, doc="stop when max overlap / radius is below this [-]")
     friction_factor: float = _f(0.0, min=0.0, max=1.0, doc="friction multiplier while expanding (PFC: 0)")
     stress: float = _f(5.0e3, gt=0.0, doc="top-cap servo stress while expanding [Pa]")
+    stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
+                                           "on its best within this many steps; 0 = never")
     max_steps: int = _f(200000, gt=0, doc="step budget")
     record_every: int = _f(1000, gt=0)
 
@@ -145,6 +147,8 @@ class SettleStage:
     name: str = _f("")
     ratio: float = _f(1.0e-2, gt=0.0, doc="mean unbalanced force / mean contact force [-]")
     check_every: int = _f(200, gt=0)
+    stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
+                                           "on its best within this many steps; 0 = never")
     max_steps: int = _f(200000, gt=0)
     record_every: int = _f(1000, gt=0)
 
@@ -159,6 +163,8 @@ class ConsolidateStage:
     tolerance: float = _f(0.02, gt=0.0, lt=1.0, doc="relative stress tolerance [-]")
     ratio: float = _f(1.0e-2, gt=0.0, doc="unbalanced-force ratio to call it steady [-]")
     hold_steps: int = _f(2000, min=0, doc="steps the stress must stay in tolerance")
+    stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
+                                           "on its best within this many steps; 0 = never")
     max_steps: int = _f(300000, gt=0)
     record_every: int = _f(1000, gt=0)
 
@@ -245,6 +251,9 @@ class OutputConfig:
 
     trajectory: bool = _f(True, doc="record positions/velocities/spins of listed balls at each record")
     snapshot_every: int = _f(0, min=0, doc="steps between /snapshots groups; 0 = only at stage ends")
+    checkpoint_every: int = _f(20000, min=0, doc="steps between checkpoints in DIR/checkpoints (the last two "
+                                                 "are kept; also at each stage end and on interruption); 0 = "
+                                                 "only those")
 
 
 STAGE_KINDS: dict[str, type] = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,
@@ -436,6 +445,13 @@ def _check_whole(config: Config, problems: list[str]) -> None:
                             f"so neighbouring pebbles touch, got {ring.pebble_spacing:g}")
 
 
+# A specimen has at least this many balls, and balls given by count fill at
+# least this fraction of the mould (a loose random packing is ~0.55: fewer balls
+# leave most of the mould empty and the test is no longer of a specimen).
+MIN_BALLS = 20
+MIN_SOLID_FRACTION = 0.25
+
+
 def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
     """The sieve curve must be valid and the balls must fit the mould."""
     from . import grading  # pure numpy
@@ -445,12 +461,27 @@ def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
     except ValueError as err:
         problems.append(f"specimen.grading: {err}")
         return
+    mould = 3.141592653589793 * (0.5 * spec.diameter) ** 2 * spec.mould_height
+    mean_volume = grading.mean_particle_volume(curve)
     if spec.particle_count:
-        mould = 3.141592653589793 * (0.5 * spec.diameter) ** 2 * spec.mould_height
-        solid_fraction = spec.particle_count * grading.mean_particle_volume(curve) / mould
+        solid_fraction = spec.particle_count * mean_volume / mould
         if solid_fraction > 0.64:  # random close packing
             problems.append(f"specimen.particle_count: {spec.particle_count} balls of this grading fill "
                             f"{solid_fraction:.2f} of the mould; at most 0.64 (close packing) can fit")
+        elif solid_fraction < MIN_SOLID_FRACTION:
+            needed = int(MIN_SOLID_FRACTION * mould / mean_volume) + 1
+            problems.append(f"specimen.particle_count: {spec.particle_count} balls of this grading fill only "
+                            f"{solid_fraction:.3f} of the mould, too few to fill it (at least "
+                            f"{MIN_SOLID_FRACTION}: {needed} balls; 0 derives the count from the porosity)")
+    count = spec.particle_count or int(round((1.0 - spec.porosity) * mould / mean_volume))
+    if count < MIN_BALLS:
+        problems.append(f"specimen: {count} balls of this grading in a {spec.diameter * 1e3:g} mm x "
+                        f"{spec.mould_height * 1e3:g} mm mould; a specimen needs at least {MIN_BALLS}")
+    largest = spec.grading.scale * max(spec.grading.sieve_size)
+    if spec.diameter < 2.0 * largest or spec.mould_height < largest:
+        problems.append(f"specimen.diameter: a {spec.diameter * 1e3:g} mm x {spec.mould_height * 1e3:g} mm mould "
+                        f"cannot hold balls up to {largest * 1e3:.3g} mm across (needs a diameter of at least "
+                        "two and a height of at least one largest ball)")
 
 
 def _normalised(config: Config) -> Config:
@@ -558,7 +589,12 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> Config:
     """Load a TOML config file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
-        raise ConfigError([f"<file>: cannot read {path}: {err.strerror}"]) from None
+        raise ConfigError([f"<file>: cannot read {path}: {err.strerror or err}"]) from None
+    except UnicodeDecodeError as err:
+        raise ConfigError([f"<file>: {path} is not UTF-8 text (byte {err.start}: {err.reason}); "
+                           "a config is a TOML file"]) from None
+    except ValueError as err:  # e.g. a NUL byte in the path
+        raise ConfigError([f"<file>: cannot read {path!r}: {err}"]) from None
     return load_text(text, overrides)

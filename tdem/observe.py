@@ -50,6 +50,13 @@ class Snapshot:
     ring_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
+def live_slots(slots, ball_count: int) -> np.ndarray:
+    """(B, S) bool: slots that hold a contact now. Entries past a row's count are stale
+    leftovers of the double-buffered rebuild (not part of the state) and may read active."""
+    active = slots.active.to_numpy()[:ball_count] == 1
+    return active & (np.arange(active.shape[1])[None, :] < slots.count.to_numpy()[:ball_count, None])
+
+
 def read_snapshot(sim: Simulation) -> Snapshot:
     """Copy the state a record needs to the host (active contacts only)."""
     m, s = sim.model, sim.state
@@ -58,7 +65,7 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     position = position_all[:b]
     radius = m.radius
     slots = s.slots
-    active = slots.active.to_numpy()[:b] == 1
+    active = live_slots(slots, b)
     rows, cols = np.nonzero(active)
     partner = slots.partner.to_numpy()[:b][rows, cols]
     force = slots.force.to_numpy()[:b][rows, cols]

@@ -5,8 +5,11 @@ Sinks see plain numpy (tdem.observe); none reaches into solver fields.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import threading
 import time
+import warnings
 
 import numpy as np
 
@@ -44,6 +47,29 @@ class Recorder:
                 direction_rad=run.shear_direction, signed=run.shear_signed)
 
 
+    def save(self) -> dict[str, np.ndarray]:
+        """What the next records depend on (the last two snapshots), as arrays for a checkpoint."""
+        out = {"step": np.array([self.step], np.int64)}
+        for key in ("snapshot", "previous"):
+            snap = getattr(self, key)
+            if snap is not None:
+                for f in dataclasses.fields(snap):
+                    out[f"{key}.{f.name}"] = np.asarray(getattr(snap, f.name))
+        return out
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        self.step = int(arrays["step"][0])
+        for key in ("snapshot", "previous"):
+            names = [f.name for f in dataclasses.fields(observe.Snapshot)]
+            if f"{key}.step" not in arrays:
+                setattr(self, key, None)
+                continue
+            values = {n: arrays[f"{key}.{n}"] for n in names if f"{key}.{n}" in arrays}
+            values["step"], values["time"] = int(values["step"]), float(values["time"])
+            setattr(self, key, observe.Snapshot(**values))
+        self.measurement = None
+
+
 class SeriesSink:
     """Appends /series rows and writes /snapshots/<step> every `snapshot_every` steps and at stage ends."""
 
@@ -69,10 +95,21 @@ class SeriesSink:
     def stage_end(self, run, stage_index: int) -> None:
         self.recorder.update(run)
         self._snapshot(run, stage_index)
-        self.writer.series.attrs["stage_seconds"] = np.array(run.stage_seconds)  # wall clock [s]
-        self.writer.series.attrs["stage_steps"] = np.array(run.stage_steps)
+        self.writer.set_attrs("series", stage_seconds=np.array(run.stage_seconds),  # wall clock [s]
+                              stage_steps=np.array(run.stage_steps))
 
-    def _snapshot(self, run, stage_index: int) -> None:
+    def save(self) -> dict[str, np.ndarray]:
+        return {"last_snapshot": np.array([self._last_snapshot], np.int64)}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        self._last_snapshot = int(arrays["last_snapshot"][0])
+
+    def snapshot_now(self, run, stage_index: int, **attrs) -> None:
+        """A snapshot at the current step (on interruption), with extra attributes."""
+        self.recorder.update(run)
+        self._snapshot(run, stage_index, extra=attrs)
+
+    def _snapshot(self, run, stage_index: int, extra: dict | None = None) -> None:
         step = run.sim.state.step
         if step == self._last_snapshot:
             return
@@ -93,7 +130,7 @@ class SeriesSink:
             "time": snap.time, "stage": run.stage_names[stage_index],
             "ring_inner_radius": run.specimen.rings.inner_radius, "ring_height": run.specimen.rings.height,
             "cap_top_z": float(top[2]), "cap_bottom_position": snap.facet_point[CAP_BOTTOM],
-            "specimen_radius": run.specimen.radius,
+            "specimen_radius": run.specimen.radius, **(extra or {}),
         })
 
     def close(self) -> None:
@@ -194,5 +231,85 @@ class VizSink:
         frame = frame_from_record(run, self.recorder)
         (self.target.log if hasattr(self.target, "log") else self.target.write)(frame)
 
+    def save(self) -> dict[str, np.ndarray]:
+        return {"last": np.array([-1 if self._last is None else self._last], np.int64)}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        last = int(arrays["last"][0])
+        self._last = None if last < 0 else last
+
     def close(self) -> None:
         self.target.close()
+
+
+CLOSE_TIMEOUT_S = 5.0
+
+
+class GuardedSink:
+    """A sink that cannot fail the run: an error drops it with one warning; closing is bounded in time.
+
+    For visualisation sinks (rerun, PNG frames): a viewer that dies, a full
+    disk under frames/ or a listener that never answers must not cost the
+    physics or the results file. ``hung`` is True when a close did not finish
+    within ``close_timeout_s`` (its thread is left behind; the CLI then ends the
+    process without waiting for it).
+    """
+
+    def __init__(self, inner, label: str, *, close_timeout_s: float = CLOSE_TIMEOUT_S):
+        self.inner = inner
+        self.label = label
+        self.close_timeout_s = close_timeout_s
+        self.dropped = False
+        self.hung = False
+
+    def _fail(self, what: str, err: BaseException) -> None:
+        warnings.warn(f"{self.label}: {what} failed ({type(err).__name__}: {err}); dropped it, the run goes on",
+                      RuntimeWarning, stacklevel=3)
+        self.dropped = True
+        self.close()
+
+    def record(self, run, stage_index: int) -> None:
+        if self.dropped:
+            return
+        try:
+            self.inner.record(run, stage_index)
+        except Exception as err:  # noqa: BLE001 - any sink error is the sink's, not the run's
+            self._fail("logging", err)
+
+    def stage_end(self, run, stage_index: int) -> None:
+        if self.dropped or not hasattr(self.inner, "stage_end"):
+            return
+        try:
+            self.inner.stage_end(run, stage_index)
+        except Exception as err:  # noqa: BLE001
+            self._fail("logging", err)
+
+    def save(self) -> dict[str, np.ndarray]:
+        return self.inner.save() if hasattr(self.inner, "save") else {}
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        if hasattr(self.inner, "load"):
+            self.inner.load(arrays)
+
+    def close(self) -> None:
+        if getattr(self, "_closed", False):
+            return
+        self._closed = True
+        errors: list[BaseException] = []
+
+        def target():
+            try:
+                self.inner.close()
+            except BaseException as err:  # noqa: BLE001
+                errors.append(err)
+
+        thread = threading.Thread(target=target, name=f"close {self.label}", daemon=True)
+        thread.start()
+        thread.join(self.close_timeout_s)
+        if thread.is_alive():
+            self.hung = True
+            warnings.warn(f"{self.label}: closing did not finish within {self.close_timeout_s:g} s "
+                          "(a viewer that never answers?); left it behind", RuntimeWarning, stacklevel=2)
+        elif errors and not self.dropped:
+            warnings.warn(f"{self.label}: closing failed ({type(errors[0]).__name__}: {errors[0]})",
+                          RuntimeWarning, stacklevel=2)

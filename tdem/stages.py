@@ -16,6 +16,7 @@ import numpy as np
 
 from . import boundaries, laws
 from .model import BALL_FACET
+from .observe import live_slots
 from .simulation import Simulation
 from .specimen import CAP_BOTTOM, CAP_TOP
 
@@ -61,10 +62,23 @@ class Run:
     stage_seconds: list = field(default_factory=list)
     stage_steps: list = field(default_factory=list)
     servo_buffer: object = None  # (3,) f64 device array cap_state writes into
+    last_record_step: int = -1
+    stage_wall_start: float = 0.0
+
+
+# A stage's stop measure counts as improved when it beats its best by this fraction.
+STALL_IMPROVEMENT = 0.05
 
 
 class Stage:
-    """Common bookkeeping: name, budget, record interval, steps taken."""
+    """Common bookkeeping: name, budget, record interval, steps taken, stall watch.
+
+    PROGRESS names the attributes that are the stage's own progress: a
+    checkpoint saves them (``save_progress``) and ``load_progress`` puts them
+    back instead of ``setup``, so a resumed stage continues where it stopped.
+    """
+
+    PROGRESS: tuple[str, ...] = ()
 
     def __init__(self, config):
         self.name = config.name or config.kind
@@ -72,9 +86,59 @@ class Stage:
         self.budget = getattr(config, "max_steps", getattr(config, "steps", 0))
         self.config = config
         self._start = 0
+        self.best: dict[str, float] = {}
+        self.last_improvement = 0
 
     def setup(self, run: "Run") -> None:
         self._start = run.sim.state.step
+        self.best = {}
+        self.last_improvement = run.sim.state.step
+
+    def save_progress(self) -> dict:
+        """The stage's progress as plain values (numbers, None, numpy arrays; a servo as two numbers)."""
+        out = {"_start": self._start, "last_improvement": self.last_improvement}
+        out.update({f"best.{k}": v for k, v in self.best.items()})
+        for name in self.PROGRESS:
+            value = getattr(self, name)
+            if isinstance(value, Servo):
+                out[f"{name}.stress"], out[f"{name}.height"] = value.stress, value.height
+            else:
+                out[name] = value
+        return out
+
+    def load_progress(self, run: "Run", progress: dict) -> None:
+        """Continue from ``save_progress`` output (instead of ``setup``)."""
+        self._start = int(progress["_start"])
+        self.last_improvement = int(progress["last_improvement"])
+        self.best = {k[5:]: float(v) for k, v in progress.items() if k.startswith("best.")}
+        for name in self.PROGRESS:
+            if f"{name}.stress" in progress:
+                servo = Servo(run.config.servo)
+                servo.stress, servo.height = float(progress[f"{name}.stress"]), float(progress[f"{name}.height"])
+                setattr(self, name, servo)
+            elif name in progress:
+                setattr(self, name, progress[name])
+
+    def improved(self, run: "Run", key: str, value: float) -> bool:
+        """Note a stop measure (lower is better); True when it beats its best by STALL_IMPROVEMENT."""
+        best = self.best.get(key, math.inf)
+        if math.isfinite(value) and (not math.isfinite(best) or value < (1.0 - STALL_IMPROVEMENT) * best):
+            self.best[key] = value
+            self.last_improvement = run.sim.state.step
+            return True
+        return False
+
+    def stalled(self, run: "Run") -> str | None:
+        """A cause of failure when the stop measure has not improved within the stage's stall_steps."""
+        window = getattr(self.config, "stall_steps", 0)
+        if not window or run.sim.state.step - self.last_improvement < window:
+            return None
+        best = ", ".join(f"{k} {v:.3g}" for k, v in self.best.items()) or "none measured"
+        return (f"stop measure not improved by {STALL_IMPROVEMENT:.0%} on its best ({best}) over the last "
+                f"{window} steps (stall_steps); {self.stop_condition()}; now {self.progress(run)}")
+
+    def stop_condition(self) -> str:
+        return "no stop condition"
 
     def taken(self, run: "Run") -> int:
         return run.sim.state.step - self._start
@@ -95,6 +159,9 @@ class Stage:
 class CycleStage(Stage):
     """Plain time stepping for a fixed number of steps."""
 
+    def stop_condition(self) -> str:
+        return f"stops after {self.config.steps} steps"
+
     def steps_until_update(self, run: Run) -> int:
         return self.config.steps - self.taken(run)
 
@@ -113,50 +180,104 @@ def check_state(sim: Simulation) -> str | None:
     return None
 
 
-def run_stages(run: Run, stages: list) -> None:
-    """Run each stage to completion, recording every stage.record_every steps."""
+# Steps between checks for a stop request (a signal): short enough to stop within a
+# fraction of a second, and on absolute step multiples, so that a resumed run
+# makes exactly the same sim.step calls as one never interrupted.
+STOP_CHECK_STEPS = 100
+
+
+class Monitor:
+    """Hooks of the run's owner (tdem.runner): stop requests, periodic and stage-end checkpoints."""
+
+    def poll(self, run: "Run") -> None:
+        """Between step pieces; may save and raise to stop the run."""
+
+    def recorded(self, run: "Run") -> None:
+        """After each record."""
+
+    def stage_done(self, run: "Run", stage_index: int) -> None:
+        """After a stage finished and its sinks saw stage_end."""
+
+
+def _advance(run: Run, count: int, monitor: Monitor) -> None:
+    """``count`` steps in pieces ending on multiples of STOP_CHECK_STEPS, polling the monitor between them.
+
+    Never after the last piece: there the stage's update is still due, and a
+    checkpoint taken before it would resume past that update.
+    """
     sim = run.sim
+    end = sim.state.step + count
+    monitor.poll(run)
+    while True:
+        step = sim.state.step
+        piece = min(end, (step // STOP_CHECK_STEPS + 1) * STOP_CHECK_STEPS) - step
+        try:
+            sim.step(piece)
+        except FloatingPointError as err:
+            raise RunFailed(run.stages[run.stage_index].name, sim.state.step, str(err)) from None
+        if sim.state.step >= end:
+            return
+        monitor.poll(run)
+
+
+def run_stages(run: Run, stages: list, *, monitor: Monitor | None = None, resume: dict | None = None) -> None:
+    """Run each stage to completion, recording every stage.record_every steps.
+
+    resume: continue a checkpoint: ``stage_index``, ``stage_started`` (False:
+    the checkpoint is a stage end and stage_index is the next stage, not set up
+    yet), ``progress`` (that stage's save_progress) and ``stage_elapsed`` [s].
+    The caller has already restored the simulation, the Run fields and the sinks.
+    """
+    sim = run.sim
+    monitor = monitor or Monitor()
     run.stages = stages
     if run.servo_buffer is None:
         import taichi as ti
 
         run.servo_buffer = ti.ndarray(ti.f64, shape=3)
-    for index, stage in enumerate(stages):
+    first = int(resume["stage_index"]) if resume else 0
+    for index in range(first, len(stages)):
+        stage = stages[index]
         run.stage_index = index
-        wall_start = time.perf_counter()
-        stage.setup(run)
-        run.stage_start_position = sim.state.position.to_numpy()[: sim.model.ball_count]
-        start = sim.state.step
-        if index == 0:
-            _record(run, index)
+        if resume and index == first and resume["stage_started"]:
+            stage.load_progress(run, resume["progress"])
+            wall_start = time.perf_counter() - float(resume["stage_elapsed"])
+        else:
+            wall_start = time.perf_counter()
+            stage.setup(run)
+            run.stage_start_position = sim.state.position.to_numpy()[: sim.model.ball_count]
+            if index == 0:
+                _record(run, index)
+                monitor.recorded(run)
+        run.stage_wall_start = wall_start
+        start = stage._start
         finished = stage.done(run)
         while not finished:
             taken = sim.state.step - start
             if taken >= stage.budget:
                 status = stage.progress(run)
                 raise RunFailed(stage.name, sim.state.step,
-                                f"stop condition not reached within its budget of {stage.budget} steps"
-                                + (f" ({status})" if status else ""))
+                                f"stop condition not reached within its budget of {stage.budget} steps "
+                                f"({stage.stop_condition()}" + (f"; now {status})" if status else ")"))
             to_record = stage.record_every - taken % stage.record_every
             chunk = max(1, min(to_record, stage.steps_until_update(run), stage.budget - taken))
-            try:
-                sim.step(chunk)
-            except FloatingPointError as err:
-                raise RunFailed(stage.name, sim.state.step, str(err)) from None
+            _advance(run, chunk, monitor)
             stage.update(run)
             finished = stage.done(run)
-            if (sim.state.step - start) % stage.record_every == 0 or finished:
-                cause = check_state(sim) or (run.specimen is not None and escaped(run))
-                if cause:
-                    _record(run, index)
-                    raise RunFailed(stage.name, sim.state.step, cause)
+            stall = None if finished else stage.stalled(run)
+            if (sim.state.step - start) % stage.record_every == 0 or finished or stall:
+                cause = check_state(sim) or (run.specimen is not None and escaped(run)) or stall
                 _record(run, index)
+                if cause:
+                    raise RunFailed(stage.name, sim.state.step, cause)
+                monitor.recorded(run)
         stage.finish(run)
         run.stage_seconds.append(time.perf_counter() - wall_start)
         run.stage_steps.append(sim.state.step - start)
         for sink in run.sinks:
             if hasattr(sink, "stage_end"):
                 sink.stage_end(run, index)
+        monitor.stage_done(run, index)
 
 
 def escaped(run: Run) -> str | None:
@@ -181,6 +302,7 @@ def escaped(run: Run) -> str | None:
 def _record(run: Run, stage_index: int) -> None:
     for sink in run.sinks:
         sink.record(run, stage_index)
+    run.last_record_step = run.sim.state.step
 
 
 def cap_state(run: Run) -> tuple[float, float, float]:
@@ -209,12 +331,29 @@ class Servo:
         run.sim.control.set_facet_velocity(CAP_TOP, np.array([0.0, 0.0, v]))
 
 
+def unbalanced_force_ratio(sim: Simulation) -> float:
+    """Mean |unbalanced force| over mean |contact force| (PFC mech.ratio.avg analogue) [-].
+
+    Simulation.unbalanced_force_ratio also counts the stale slots past each
+    row's count (tdem.observe.live_slots), so its value depends on leftovers a
+    checkpoint does not carry; this one reads only live contacts, so a resumed
+    run stops its stages at the same step as one never interrupted.
+    """
+    b = sim.model.ball_count
+    s = sim.state
+    net = np.linalg.norm(s.net_force.to_numpy()[:b], axis=1).mean()
+    forces = [np.linalg.norm(s.slots.force.to_numpy()[:b][live_slots(s.slots, b)], axis=1)]
+    facet_active = s.facet_active.to_numpy()[:b] == 1
+    forces.append(np.linalg.norm(s.facet_force.to_numpy()[:b][facet_active], axis=1))
+    all_forces = np.concatenate(forces)
+    return float(net / all_forces.mean()) if all_forces.size and all_forces.mean() > 0 else math.inf
+
+
 def max_overlap_ratio(sim: Simulation) -> float:
     """Largest contact overlap / smaller radius over ball contacts [-]."""
     m, s = sim.model, sim.state
     b = m.ball_count
-    active = s.slots.active.to_numpy()[:b] == 1
-    rows, cols = np.nonzero(active)
+    rows, cols = np.nonzero(live_slots(s.slots, b))
     if not len(rows):
         return 0.0
     partner = s.slots.partner.to_numpy()[:b][rows, cols]
@@ -225,6 +364,8 @@ def max_overlap_ratio(sim: Simulation) -> float:
 
 class GenerateStage(Stage):
     """Radius expansion in `increments` steps to the sampled radii, then relax overlaps."""
+
+    PROGRESS = ("factor", "working_params", "servo", "done_increments", "last_increment", "overlap")
 
     def setup(self, run: Run) -> None:
         super().setup(run)
@@ -258,9 +399,11 @@ class GenerateStage(Stage):
             run.sim.scale_ball_radii(self.factor)
             self.done_increments += 1
             self.last_increment = run.sim.state.step
+            self.improved(run, "increments_left", self.config.increments - self.done_increments + 0.5)
         else:
             self.overlap = max_overlap_ratio(run.sim)
             self.last_increment = run.sim.state.step - self.config.cycles // 2
+            self.improved(run, "overlap", self.overlap)
 
     def done(self, run: Run) -> bool:
         return self.done_increments == self.config.increments and self.overlap < self.config.overlap_tolerance
@@ -269,13 +412,19 @@ class GenerateStage(Stage):
         run.sim.set_friction(self.working_params)
         run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
 
+    def stop_condition(self) -> str:
+        return (f"stops after {self.config.increments} increments with max overlap / radius below "
+                f"{self.config.overlap_tolerance:g}")
+
     def progress(self, run: Run) -> str:
         return (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
-                f"top cap {self.servo.stress / 1e3:.1f} kPa")
+                f"top cap {self.servo.stress / 1e3:.1f} kPa (servo target {self.config.stress / 1e3:.1f} kPa)")
 
 
 class SettleStage(Stage):
     """Gravity on; done when the mean unbalanced-force ratio is below `ratio`."""
+
+    PROGRESS = ("ratio",)
 
     def setup(self, run: Run) -> None:
         super().setup(run)
@@ -289,10 +438,14 @@ class SettleStage(Stage):
 
     def update(self, run: Run) -> None:
         if self.taken(run) % self.config.check_every == 0:
-            self.ratio = run.sim.unbalanced_force_ratio()
+            self.ratio = unbalanced_force_ratio(run.sim)
+            self.improved(run, "unbalanced_ratio", self.ratio)
 
     def done(self, run: Run) -> bool:
         return self.ratio < self.config.ratio
+
+    def stop_condition(self) -> str:
+        return f"stops when the unbalanced ratio is below {self.config.ratio:g}"
 
     def progress(self, run: Run) -> str:
         return f"unbalanced ratio {self.ratio:.3g}"
@@ -300,6 +453,8 @@ class SettleStage(Stage):
 
 class ConsolidateStage(Stage):
     """Top-cap servo to the target stress; done when held within tolerance and steady."""
+
+    PROGRESS = ("servo", "in_tolerance_since", "ratio")
 
     def setup(self, run: Run) -> None:
         super().setup(run)
@@ -317,12 +472,16 @@ class ConsolidateStage(Stage):
     def update(self, run: Run) -> None:
         self.servo.update(run, self.config.stress)
         step = run.sim.state.step
-        if abs(self.servo.stress - self.config.stress) <= self.config.tolerance * self.config.stress:
+        error = abs(self.servo.stress - self.config.stress) / self.config.stress
+        self.improved(run, "stress_error", error)
+        if error <= self.config.tolerance:
             if self.in_tolerance_since is None:
                 self.in_tolerance_since = step
+                self.improved(run, "out_of_tolerance", 0.5)  # reaching the tolerance is progress, once
             held = step - self.in_tolerance_since
             if held >= self.config.hold_steps and held % 500 < run.config.servo.every:
-                self.ratio = run.sim.unbalanced_force_ratio()
+                self.ratio = unbalanced_force_ratio(run.sim)
+                self.improved(run, "unbalanced_ratio", self.ratio)
         else:
             self.in_tolerance_since = None
 
@@ -332,8 +491,14 @@ class ConsolidateStage(Stage):
     def finish(self, run: Run) -> None:
         run.height_reference = self.servo.height
 
+    def stop_condition(self) -> str:
+        c = self.config
+        return (f"stops when the vertical stress is within {c.tolerance:.0%} of the target {c.stress / 1e3:g} kPa "
+                f"for {c.hold_steps} steps and the unbalanced ratio is below {c.ratio:g}")
+
     def progress(self, run: Run) -> str:
-        return f"vertical stress {self.servo.stress / 1e3:.1f} kPa"
+        return (f"vertical stress {self.servo.stress / 1e3:.1f} kPa (target {self.config.stress / 1e3:g} kPa), "
+                f"unbalanced ratio {self.ratio:.3g}")
 
 
 def shear_path(kind: str, amplitude: float):
@@ -352,6 +517,9 @@ def shear_path(kind: str, amplitude: float):
 
 class ShearStage(Stage):
     """Bottom cap along the shear path at the strain rate; top cap servoed (drained) or held."""
+
+    PROGRESS = ("target", "servo", "along", "across", "omega", "strain")
+    omega = 0.0
 
     def setup(self, run: Run) -> None:
         super().setup(run)
@@ -411,8 +579,15 @@ class ShearStage(Stage):
             return self.strain >= self.config.target_strain
         return self._phase(run) >= 2 * math.pi * self.config.cycles
 
+    def stop_condition(self) -> str:
+        if self.config.path == "monotonic":
+            return f"stops at a shear strain of {100 * self.config.target_strain:g} %"
+        return f"stops after {self.config.cycles:g} cycles of the {self.config.path} path"
+
     def progress(self, run: Run) -> str:
-        return f"shear strain {100 * self.strain:.2f} %, vertical stress {self.servo.stress / 1e3:.1f} kPa"
+        target = f" (target {self.target / 1e3:g} kPa)" if self.config.mode == "drained" else ""
+        return (f"shear strain {100 * self.strain:.2f} %, vertical stress {self.servo.stress / 1e3:.1f} kPa"
+                + target)
 
 
 STAGES = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,

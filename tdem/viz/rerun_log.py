@@ -6,10 +6,15 @@ Follows the measured recipe in reference/rerun_and_rendering.md section 1:
 - "serve": host a gRPC server in this process (`GrpcServerSink`) that a viewer
   can attach to at any time, and also write the file; never blocks.
 - "connect": stream to an already running viewer at `url` and also write the
-  file. The port is probed first because `connect_grpc` with nothing
-  listening eventually blocks the logging thread (pitfall P1); if nothing
-  answers, the logger warns and only writes the file. (A viewer that goes
-  away mid-run can still stall logging; "serve" is the safe live mode.)
+  file. The viewer is probed first with an HTTP/2 connection preface (a gRPC
+  server answers with its SETTINGS frame at once): `connect_grpc` with nothing
+  listening eventually blocks the logging thread (pitfall P1), and a socket
+  that accepts but never answers blocks `disconnect` and interpreter exit for
+  ever. If nothing answers, the logger warns and only writes the file. (A
+  viewer that goes away mid-run can still stall closing; the run's sinks close
+  in bounded time, tdem.sinks.GuardedSink.)
+- a "serve" port already in use is found by binding it first: one warning,
+  the file only.
 
 Each logger owns its own `rr.RecordingStream`, so several can coexist (tests)
 and the global Rerun state is left alone. `rerun` is imported only when a
@@ -39,13 +44,37 @@ _RING_COLOR = (150, 150, 150)
 _CAP_COLOR = (70, 70, 70)
 
 
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
 def _port_open(host: str, port: int, timeout_s: float) -> str | None:
-    """None if a TCP connect to host:port succeeds within `timeout_s` [s], else the error text."""
+    """None if a gRPC (HTTP/2) server at host:port answers within `timeout_s` [s], else why not.
+
+    A TCP connect alone is not enough: a listener that accepts and never
+    answers would later hang the recording stream's shutdown.
+    """
     try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return None
+        with socket.create_connection((host, port), timeout=timeout_s) as conn:
+            conn.settimeout(timeout_s)
+            conn.sendall(_HTTP2_PREFACE)
+            reply = conn.recv(9)
+    except socket.timeout:
+        return f"connected, but no answer within {timeout_s:g} s"
     except OSError as error:
         return str(error) or type(error).__name__
+    if len(reply) < 4 or reply[3] != 0x04:  # an HTTP/2 frame header whose type is SETTINGS
+        return "it does not speak gRPC (HTTP/2)"
+    return None
+
+
+def port_in_use(port: int, host: str = "127.0.0.1") -> str | None:
+    """None if `port` can be bound on `host`, else the error text."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as error:
+            return str(error) or type(error).__name__
+    return None
 
 
 def _polar_curve(bin_deg: np.ndarray, value: np.ndarray) -> np.ndarray:
@@ -92,7 +121,8 @@ class RerunLogger:
     def __init__(self, run_dir: str | Path, *, mode: str = "save", url: str | None = None, port: int = 9876,
                  color_by: str = "displacement", forces: str = "all", specimen_radius: float | None = None,
                  specimen_height: float | None = None, connect_timeout_s: float = 1.0,
-                 recording_id: str | None = None, application_id: str = "tdem"):
+                 recording_id: str | None = None, application_id: str = "tdem", filename: str = "tdem.rrd",
+                 close_timeout_s: float = 3.0):
         import rerun as rr
 
         if mode not in MODES:
@@ -104,7 +134,8 @@ class RerunLogger:
         self._rr = rr
         self.color_by = color_by
         self.forces = forces
-        self.path = Path(run_dir) / "tdem.rrd"
+        self.path = Path(run_dir) / filename
+        self.close_timeout_s = close_timeout_s
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.url: str | None = None
         self.mode = mode
@@ -117,7 +148,13 @@ class RerunLogger:
         self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
         blueprint = self._blueprint(specimen_radius, specimen_height)
         file_sink = rr.FileSink(self.path)
-        if mode == "serve":
+        busy = port_in_use(port) if mode == "serve" else None
+        if busy is not None:
+            warnings.warn(f"rerun serve: port {port} on 127.0.0.1 is in use ({busy}); logging to {self.path} only",
+                          RuntimeWarning, stacklevel=2)
+            self._rec.set_sinks(file_sink, default_blueprint=blueprint)
+            self.mode = "save"
+        elif mode == "serve":
             server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port, server_memory_limit="1GiB")
             self._rec.set_sinks(server, file_sink, default_blueprint=blueprint)
             self.url = server.uri
@@ -238,7 +275,7 @@ class RerunLogger:
     def close(self) -> None:
         """Flush everything to the file (and viewer) and end the recording; stops a "serve" server."""
         # A finite timeout: a viewer that vanished must not hang the end of a run (pitfall P1).
-        self._rec.flush(timeout_sec=30.0)
+        self._rec.flush(timeout_sec=self.close_timeout_s)
         self._rec.disconnect()
 
     def __enter__(self) -> RerunLogger:
