@@ -13,18 +13,30 @@ Exit codes (scripts can trust them):
 
 from __future__ import annotations
 
-import argparse
-import math
-import os
-import sys
-import tempfile
-import traceback
-from importlib import resources
-from pathlib import Path
+import signal as _signal
+import sys as _sys
 
-from .config import ConfigError, effective_toml, load, load_text
-from .interrupts import Interrupted, Interrupts
-from .runner import BadInput
+
+def _quiet_exit(signum, frame):  # a signal before main() runs: nothing written yet, no traceback
+    raise SystemExit(128 + signum)
+
+
+if __name__ == "__main__" or _sys.argv[0].rsplit("/", 1)[-1] == "tdem":  # the command, not a library import
+    for _s in (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP):
+        _signal.signal(_s, _quiet_exit)
+
+import argparse  # noqa: E402 - after the handlers, so a Ctrl-C during imports is clean
+import math  # noqa: E402
+import os  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import traceback  # noqa: E402
+from importlib import resources  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from .config import ConfigError, effective_toml, load, load_text  # noqa: E402
+from .interrupts import Interrupted, Interrupts  # noqa: E402
+from .rundir import BadInput  # noqa: E402
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 EXIT_BAD_CONFIG = EXIT_BAD_INPUT
@@ -187,8 +199,12 @@ def _check_run_flags(args: argparse.Namespace) -> None:
         raise BadInput("--from RUN_DIR needs --stage NAME (the stage whose end state to start from)")
     for name in ("out", "resume", "from_dir", "config"):
         value = getattr(args, name)
+        flag = {"from_dir": "--from", "config": "CONFIG"}.get(name, f"--{name}")
         if value is not None and "\x00" in value:
-            raise BadInput(f"--{name.replace('_', '-')}: the path contains a NUL byte")
+            raise BadInput(f"{flag}: the path contains a NUL byte")
+        if value is not None and not value.strip():
+            raise BadInput(f"{flag}: an empty path is not a folder" if name != "config" else
+                           "CONFIG: an empty path is not a file")
 
 
 def _run(args: argparse.Namespace, interrupts: Interrupts, context: dict) -> int:

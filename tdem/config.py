@@ -11,6 +11,7 @@ Each field's ``metadata`` holds its checks: ``min``/``max`` (inclusive),
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -47,7 +48,7 @@ class SimulationConfig:
     dt: float = _f(1.0e-6, gt=0.0, doc="time step [s]")
     gravity: Vec3 = _f((0.0, 0.0, -9.81), doc="gravitational acceleration [m/s^2]")
     arch: str = _f("cpu", choices=("cpu", "cuda", "gpu", "vulkan", "metal"))
-    seed: int = _f(0, min=0, doc="seed for every random choice of the run")
+    seed: int = _f(0, min=0, max=2**63 - 1, doc="seed for every random choice of the run")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -345,7 +346,7 @@ def _build_value(tp: Any, value: Any, path: str, meta: dict, problems: list[str]
 def _build_item(tp: Any, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
     if tp is StageConfig:
         kind = value.get("kind") if isinstance(value, dict) else None
-        if kind not in STAGE_KINDS:
+        if not isinstance(kind, str) or kind not in STAGE_KINDS:
             problems.append(f"{path}.kind: must be one of {list(STAGE_KINDS)}, got {kind!r}")
             return None
         tp = STAGE_KINDS[kind]
@@ -449,6 +450,7 @@ def _check_whole(config: Config, problems: list[str]) -> None:
 # least this fraction of the mould (a loose random packing is ~0.55: fewer balls
 # leave most of the mould empty and the test is no longer of a specimen).
 MIN_BALLS = 20
+MAX_BALLS = 20_000_000  # beyond any one machine's memory for the state and contact tables
 MIN_SOLID_FRACTION = 0.25
 
 
@@ -458,11 +460,14 @@ def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
 
     try:
         curve = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
-    except ValueError as err:
+        mean_volume = grading.mean_particle_volume(curve)
+    except (ValueError, ArithmeticError) as err:
         problems.append(f"specimen.grading: {err}")
         return
-    mould = 3.141592653589793 * (0.5 * spec.diameter) ** 2 * spec.mould_height
-    mean_volume = grading.mean_particle_volume(curve)
+    mould = math.pi * (0.5 * spec.diameter) * (0.5 * spec.diameter) * spec.mould_height
+    if not (mean_volume > 0 and math.isfinite(mean_volume) and math.isfinite(mould)):
+        problems.append(f"specimen.grading: sieve sizes x scale {spec.grading.scale:g} give no finite ball size")
+        return
     if spec.particle_count:
         solid_fraction = spec.particle_count * mean_volume / mould
         if solid_fraction > 0.64:  # random close packing
@@ -473,8 +478,15 @@ def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
             problems.append(f"specimen.particle_count: {spec.particle_count} balls of this grading fill only "
                             f"{solid_fraction:.3f} of the mould, too few to fill it (at least "
                             f"{MIN_SOLID_FRACTION}: {needed} balls; 0 derives the count from the porosity)")
-    count = spec.particle_count or int(round((1.0 - spec.porosity) * mould / mean_volume))
-    if count < MIN_BALLS:
+    derived = (1.0 - spec.porosity) * mould / mean_volume
+    if not math.isfinite(derived):
+        problems.append(f"specimen.grading: balls of scale {spec.grading.scale:g} are too small to count in the mould")
+        return
+    count = spec.particle_count or int(round(derived))
+    if count > MAX_BALLS:
+        problems.append(f"specimen: {count:.3g} balls of this grading would fill a {spec.diameter * 1e3:g} mm x "
+                        f"{spec.mould_height * 1e3:g} mm mould; at most {MAX_BALLS:.0e}")
+    elif count < MIN_BALLS:
         problems.append(f"specimen: {count} balls of this grading in a {spec.diameter * 1e3:g} mm x "
                         f"{spec.mould_height * 1e3:g} mm mould; a specimen needs at least {MIN_BALLS}")
     largest = spec.grading.scale * max(spec.grading.sieve_size)

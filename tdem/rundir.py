@@ -29,6 +29,10 @@ class OutputError(Exception):
     """The output folder cannot be used (exit 2); the message says why."""
 
 
+class BadInput(Exception):
+    """Bad input that is not a config key: flags, --from / --resume folders, render inputs (exit 2)."""
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process with this id exists (signal 0 probes without sending anything)."""
     if pid <= 0:
@@ -199,5 +203,5 @@ def _rmdir_if_empty(path: Path) -> None:
             raise
 
 
-__all__ = ["OutputError", "RunLock", "check_new_run", "check_existing_run", "check_writable", "remove_run_files",
+__all__ = ["BadInput", "OutputError", "RunLock", "check_new_run", "check_existing_run", "check_writable", "remove_run_files",
            "holds_run", "lock_owner", "shutil"]

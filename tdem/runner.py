@@ -29,7 +29,7 @@ import numpy as np
 from . import rundir
 from .config import Config, ConfigError, effective_toml, load_text
 from .interrupts import Interrupted, Interrupts
-from .rundir import OutputError
+from .rundir import BadInput, OutputError
 
 CHECKPOINT_FORMAT = 1
 KEEP_ROLLING = 2
@@ -41,10 +41,6 @@ SAFE_DT_FRACTION = 0.3
 QUASI_STATIC_INERTIAL_NUMBER = 1.0e-3
 # Run fields a checkpoint carries (stages.Run), besides the arrays below.
 RUN_SCALARS = ("vertical_target", "height_reference", "shear_direction", "shear_signed", "last_record_step")
-
-
-class BadInput(Exception):
-    """Bad input that is not a config key: flags, --from / --resume folders (exit 2)."""
 
 
 @dataclass
@@ -65,11 +61,31 @@ class Options:
 
 
 def critical_dt(sim, spec) -> float:
-    """sqrt(m/k) of the smallest ball at its final size on the stiffest contact the run can form [s]."""
-    from .model import critical_timestep
+    """sqrt(m/k) of the smallest ball at its final size on the stiffest contact it can form [s].
 
-    # sqrt(m/k) grows with the radius (m ~ r^3, k ~ r): judge the specimen at its final size.
-    return critical_timestep(sim.model) / (spec.initial_scale if spec is not None else 1.0)
+    Only the families the run can form count (pfc_formulas.md section 4,
+    kn = pi E r_min^2 / L): ball-ball between two of the smallest balls
+    (pi E r / 2), ball-facet when there are planes (pi E r), ball-pebble when
+    there are rings (pi E min(r, rp)^2 / (r + rp)). sqrt(m/k) grows with the
+    radius (m ~ r^3, k ~ r), so a specimen is judged at its final size.
+    """
+    from . import laws
+    from .model import BALL_BALL, BALL_FACET, BALL_PEBBLE
+
+    m = sim.model
+    b = m.ball_count
+    scale = spec.initial_scale if spec is not None else 1.0
+    smallest = int(np.argmin(m.radius[:b]))
+    r = float(m.radius[smallest]) / scale
+    mass = float(m.mass[smallest]) / scale**3
+    emod = m.family_params[:, laws.EMOD]
+    stiffness = [math.pi * emod[BALL_BALL] * r / 2.0] if b > 1 else []
+    if m.facet_count:
+        stiffness.append(math.pi * emod[BALL_FACET] * r)
+    if m.rings is not None:
+        rp = float(m.rings.pebble_radius) if not m.rings.smooth else math.inf
+        stiffness.append(math.pi * emod[BALL_PEBBLE] * (r if rp == math.inf else min(r, rp) ** 2 / (r + rp)))
+    return math.sqrt(mass / max(stiffness)) if stiffness else math.inf
 
 
 def check_timestep(config: Config, sim, spec, *, force: bool) -> None:

@@ -1,0 +1,267 @@
+"""Checkpoints, resume, --from, signals and a viewer that never answers, on a real (tiny) specimen run.
+
+One reference run of a 300-ball specimen (generate -> settle -> consolidate ->
+drained shear to 3 %, checkpoint every 1000 steps) feeds every test. The
+interrupted runs start ``--from`` its consolidation, so only their shear
+(~6,000 steps) runs; their /series, history copied from the reference
+included, must be byte-identical to the reference's.
+"""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from tdem import cli, rundir, runner
+
+pytestmark = pytest.mark.slow
+
+TINY = """
+[simulation]
+dt = 1.0e-6
+seed = 3
+[specimen]
+diameter = 0.020
+mould_height = 0.010
+particle_count = 300
+porosity = 0.40
+[servo]
+max_velocity = 0.2
+every = 2
+[output]
+checkpoint_every = 1000
+[[stages]]
+kind = "generate"
+increments = 3
+cycles = 200
+overlap_tolerance = 0.05
+record_every = 200
+[[stages]]
+kind = "settle"
+ratio = 0.1
+record_every = 200
+[[stages]]
+kind = "consolidate"
+stress = 50.0e3
+hold_steps = 300
+tolerance = 0.05
+ratio = 0.1
+record_every = 200
+[[stages]]
+kind = "shear"
+strain_rate = 5.0
+target_strain = 0.03
+record_every = 200
+"""
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("resume")
+    cfg = folder / "tiny.toml"
+    cfg.write_text(TINY)
+    out = folder / "reference"
+    assert cli.main(["run", str(cfg), "--out", str(out)]) == 0
+    return cfg, out
+
+
+def series(out: Path) -> dict[str, bytes]:
+    with h5py.File(out / "results.h5", "r") as f:
+        s = f["series"]
+        rows = int(s.attrs["rows"])
+        assert {len(d) for d in s.values()} == {rows}, "a torn row"
+        return {name: d[()].tobytes() for name, d in s.items()}
+
+
+def final_snapshot(out: Path) -> dict[str, bytes]:
+    with h5py.File(out / "results.h5", "r") as f:
+        last = max(f["snapshots"], key=int)
+        return {"step": last.encode(), **{k: v[()].tobytes() for k, v in f["snapshots"][last].items()}}
+
+
+def assert_same_run(out: Path, reference: Path) -> None:
+    a, b = series(out), series(reference)
+    assert a.keys() == b.keys()
+    assert [n for n in a if a[n] != b[n]] == []
+    assert final_snapshot(out) == final_snapshot(reference)
+
+
+def start_from_consolidate(reference, out: Path, *extra) -> subprocess.Popen:
+    cfg, ref = reference
+    return subprocess.Popen([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out), "--from", str(ref),
+                             "--stage", "consolidate", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+class Watch:
+    """Reads a run's stderr in a thread; ``until(text)`` waits for a line containing it."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc = proc
+        self.lines: list[str] = []
+        self.thread = threading.Thread(target=lambda: self.lines.extend(proc.stderr), daemon=True)
+        self.thread.start()
+
+    def until(self, text: str, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(text in line for line in list(self.lines)):
+                return
+            if self.proc.poll() is not None and not self.thread.is_alive():
+                break
+            time.sleep(0.01)
+        self.proc.kill()
+        raise AssertionError(f"never saw {text!r}:\n{''.join(self.lines)}")
+
+    def finish(self, timeout: float = 120.0) -> tuple[int, str]:
+        code = self.proc.wait(timeout)
+        self.thread.join(10)
+        return code, "".join(self.lines)
+
+
+def test_from_a_stage_equals_the_original_runs_shear(reference, tmp_path):
+    cfg, ref = reference
+    out = tmp_path / "from"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--from", str(ref), "--stage", "consolidate"]) == 0
+    assert_same_run(out, ref)
+    with h5py.File(out / "results.h5", "r") as f:
+        assert f.attrs["from_stage"] == "consolidate"
+
+
+def test_from_refuses_a_config_that_does_not_agree_with_the_specimen(reference, tmp_path, capsys):
+    cfg, ref = reference
+    for sets, key in ((["contact.ball_ball.fric=0.3"], "contact.ball_ball.fric"),
+                      (["stages.2.stress=60e3"], "stages[2].stress"), (["specimen.seed=1"], "specimen")):
+        capsys.readouterr()
+        code = cli.main(["run", str(cfg), "--out", str(tmp_path / "n"), "--from", str(ref), "--stage", "consolidate",
+                         *[a for s in sets for a in ("--set", s)]])
+        assert code == 2
+        assert key in capsys.readouterr().err
+    assert not (tmp_path / "n").exists()
+    # A different shear (rate, path) is what --from is for.
+    assert not runner.config_disagreements(*(runner.load_text(TINY.replace(a, b)) for a, b in
+                                             (("", ""), ("strain_rate = 5.0", "strain_rate = 2.0"))), 2)
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130), (signal.SIGHUP, 129)])
+def test_a_signal_in_shear_saves_and_the_resumed_run_is_byte_identical(reference, tmp_path, signum, code):
+    out = tmp_path / "run"
+    proc = start_from_consolidate(reference, out)
+    watch = Watch(proc)
+    watch.until("shear] step 1000/")
+    proc.send_signal(signum)
+    returncode, err = watch.finish()
+    assert returncode == code, err
+    assert "Traceback" not in err
+    assert f"resume with: tdem run --resume {out}" in err and "stopped in stage 'shear' at step" in err
+    step = int(err.split("at step ")[1].split(";")[0])
+    with h5py.File(out / "results.h5", "r") as f:  # whole, with a last record and snapshot at the stop
+        assert int(f["series/step"][-1]) == step and str(step) in f["snapshots"]
+        assert f["snapshots"][str(step)].attrs["interrupted"]
+    assert (out / "checkpoints" / f"step-{step:010d}.h5").exists()
+    assert not (out / rundir.LOCK_NAME).exists()
+    series(out)
+    assert cli.main(["run", "--resume", str(out)]) == 0
+    assert_same_run(out, reference[1])
+
+
+def test_after_sigkill_the_run_resumes_from_its_last_checkpoint_byte_identical(reference, tmp_path):
+    out = tmp_path / "run"
+    proc = start_from_consolidate(reference, out)
+    watch = Watch(proc)
+    watch.until("shear] step 2400/")
+    proc.kill()
+    watch.finish()
+    checkpoints = sorted((out / "checkpoints").glob("step-*.h5"))
+    assert 1 <= len(checkpoints) <= runner.KEEP_ROLLING
+    assert (out / rundir.LOCK_NAME).exists()  # stale: its process is gone, a resume takes it over
+    assert cli.main(["run", "--resume", str(out)]) == 0
+    assert_same_run(out, reference[1])
+
+
+def test_a_second_signal_ends_at_once_and_damages_nothing(reference, tmp_path):
+    out = tmp_path / "run"
+    proc = start_from_consolidate(reference, out)
+    watch = Watch(proc)
+    watch.until("shear] step 1000/")
+    proc.send_signal(signal.SIGTERM)
+    time.sleep(0.002)
+    proc.send_signal(signal.SIGTERM)
+    returncode, err = watch.finish()
+    assert returncode == 143 and "Traceback" not in err, err
+    series(out)  # readable, every dataset the same length
+    assert runner.latest_checkpoint(out) is not None
+    assert cli.main(["run", "--resume", str(out)]) == 0
+    assert_same_run(out, reference[1])
+
+
+@pytest.mark.parametrize("delay", [0.15, 0.4, 1.5, 3.0])
+def test_ctrl_c_at_any_moment_of_start_up_is_clean(tmp_path, delay):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "tdem.cli", "run", "--out", str(out), "--set",
+                             "stages.3.target_strain=0.001"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    if "during start-up" in err:
+        assert not out.exists()  # nothing was written
+    else:
+        series(out)
+
+
+def test_a_listener_that_never_answers_does_not_hold_the_run(reference, tmp_path):
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(8)
+    port = listener.getsockname()[1]
+    held = []
+    threading.Thread(target=lambda: [held.append(listener.accept()) for _ in range(8)], daemon=True).start()
+    out = tmp_path / "run"
+    start = time.monotonic()
+    try:
+        proc = start_from_consolidate(reference, out, "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy",
+                                      "--log-every", "1000")
+        _, err = proc.communicate(timeout=180)
+    finally:
+        listener.close()
+    assert proc.returncode == 0, err
+    assert time.monotonic() - start < 120
+    assert "no Rerun viewer answers" in err and "Traceback" not in err
+    assert held, "the probe never connected"
+    assert (out / "tdem.rrd").stat().st_size > 0
+    assert_same_run(out, reference[1])
+    with h5py.File(out / "results.h5", "r") as f:
+        assert len(f["series"].attrs["stage_steps"]) == 4
+
+
+def test_stage_guards_fail_early_naming_their_numbers(reference, tmp_path, capsys):
+    cfg, ref = reference
+    # Settling to an unbalanced ratio it cannot reach: fails on the stall window, long before its budget.
+    code = cli.main(["run", str(cfg), "--out", str(tmp_path / "stall"), "--from", str(ref), "--stage", "generate",
+                     "--set", "stages.1.ratio=1e-12", "--set", "stages.1.stall_steps=2000",
+                     "--set", "stages.1.max_steps=100000"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "stage 'settle' failed" in err and "not improved by 5% on its best (unbalanced_ratio" in err
+    assert "over the last 2000 steps" in err and "below 1e-12" in err
+    with h5py.File(tmp_path / "stall" / "results.h5", "r") as f:
+        assert int(f["series/step"][-1]) < 1400 + 20000
+    # A consolidation out of budget names its target.
+    code = cli.main(["run", str(cfg), "--out", str(tmp_path / "budget"), "--from", str(ref), "--stage", "settle",
+                     "--set", "stages.2.max_steps=300"])
+    err = capsys.readouterr().err
+    assert code == 1 and "budget of 300 steps" in err and "target 50 kPa" in err
+    # The reference run, with the default windows, passed all its stages: the safe neighbour.
+    with h5py.File(ref / "results.h5", "r") as f:
+        assert len(f["series"].attrs["stage_steps"]) == 4
