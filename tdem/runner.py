@@ -503,7 +503,11 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
             outcome = Outcome(stop.code)
     finally:
         for sink in sinks:
-            sink.close()
+            try:
+                sink.close()
+            except Exception as err:  # noqa: BLE001 - closing one sink must not skip the results file
+                print(f"tdem: warning: closing {type(sink).__name__} failed ({type(err).__name__}: {err})",
+                      file=sys.stderr)
             outcome.hung_sinks |= bool(getattr(sink, "hung", False))
         writer.close()
         lock.release()

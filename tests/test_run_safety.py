@@ -380,3 +380,44 @@ def test_a_serve_port_in_use_and_a_silent_listener_are_found_before_logging(tmp_
         logger.close()
     finally:
         listener.close()
+
+
+# ---------------------------------------------------------------------------- guards (unit level)
+
+
+def test_the_inertial_number_warning_fires_above_1e_3_only():
+    from types import SimpleNamespace
+
+    from tdem import config, runner
+
+    spec = SimpleNamespace(target_radius=np.full(10, 0.5e-3))  # d = 1 mm
+    fast = config.load_text(cli.default_config_text())  # 20 /s at 200 kPa: I = 20 * 1e-3 * sqrt(2650 / 2e5)
+    (warning,) = runner.inertial_warnings(fast, spec)
+    assert "I = rate d sqrt(rho / sigma) = 0.0023" in warning and "not quasi-static" in warning
+    assert "stages[3]" in warning
+    slow = config.load_text(cli.default_config_text(), ("stages.3.strain_rate=0.5",))  # I = 5.8e-5
+    assert runner.inertial_warnings(slow, spec) == []
+
+
+def test_the_stall_window_trips_on_a_flat_measure_and_not_on_a_falling_one():
+    from types import SimpleNamespace
+
+    from tdem import config
+
+    cfg = config.load_text(cli.default_config_text(), ("stages.1.stall_steps=1000",))
+    state = SimpleNamespace(step=0)
+    run = SimpleNamespace(sim=SimpleNamespace(state=state))
+    falling, flat = stages.SettleStage(cfg.stages[1]), stages.SettleStage(cfg.stages[1])
+    for stage in (falling, flat):
+        stage.ratio = 1.0
+        stage.best, stage.last_improvement = {}, 0
+    for k in range(1, 30):
+        state.step = 200 * k
+        falling.ratio = 0.9**k
+        falling.improved(run, "unbalanced_ratio", falling.ratio)
+        flat.ratio = 0.69 + 0.01 * (-1) ** k
+        flat.improved(run, "unbalanced_ratio", flat.ratio)
+        assert falling.stalled(run) is None
+    cause = flat.stalled(run)
+    assert cause is not None and "unbalanced_ratio 0.68" in cause and "last 1000 steps" in cause
+    assert "below 0.05" in cause and "now unbalanced ratio 0.68" in cause
