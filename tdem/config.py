@@ -11,6 +11,7 @@ Each field's ``metadata`` holds its checks: ``min``/``max`` (inclusive),
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -47,7 +48,7 @@ class SimulationConfig:
     dt: float = _f(1.0e-6, gt=0.0, doc="time step [s]")
     gravity: Vec3 = _f((0.0, 0.0, -9.81), doc="gravitational acceleration [m/s^2]")
     arch: str = _f("cpu", choices=("cpu", "cuda", "gpu", "vulkan", "metal"))
-    seed: int = _f(0, min=0, doc="seed for every random choice of the run")
+    seed: int = _f(0, min=0, max=2**63 - 1, doc="seed for every random choice of the run")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -138,6 +139,8 @@ class GenerateStage:
     overlap_tolerance: float = _f(0.02, gt=0.0, doc="stop when max overlap / radius is below this [-]")
     friction_factor: float = _f(0.0, min=0.0, max=1.0, doc="friction multiplier while expanding (PFC: 0)")
     stress: float = _f(5.0e3, gt=0.0, doc="top-cap servo stress while expanding [Pa]")
+    stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
+                                           "on its best within this many steps; 0 = never")
     max_steps: int = _f(200000, gt=0, doc="step budget")
     record_every: int = _f(1000, gt=0)
 
@@ -150,6 +153,8 @@ class SettleStage:
     name: str = _f("")
     ratio: float = _f(1.0e-2, gt=0.0, doc="mean unbalanced force / mean contact force [-]")
     check_every: int = _f(200, gt=0)
+    stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
+                                           "on its best within this many steps; 0 = never")
     max_steps: int = _f(200000, gt=0)
     record_every: int = _f(1000, gt=0)
 
@@ -164,6 +169,8 @@ class ConsolidateStage:
     tolerance: float = _f(0.02, gt=0.0, lt=1.0, doc="relative stress tolerance [-]")
     ratio: float = _f(1.0e-2, gt=0.0, doc="unbalanced-force ratio to call it steady [-]")
     hold_steps: int = _f(2000, min=0, doc="steps the stress must stay in tolerance")
+    stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
+                                           "on its best within this many steps; 0 = never")
     max_steps: int = _f(300000, gt=0)
     record_every: int = _f(1000, gt=0)
 
@@ -250,6 +257,9 @@ class OutputConfig:
 
     trajectory: bool = _f(True, doc="record positions/velocities/spins of listed balls at each record")
     snapshot_every: int = _f(0, min=0, doc="steps between /snapshots groups; 0 = only at stage ends")
+    checkpoint_every: int = _f(20000, min=0, doc="steps between checkpoints in DIR/checkpoints (the last two "
+                                                 "are kept; also at each stage end and on interruption); 0 = "
+                                                 "only those")
 
 
 STAGE_KINDS: dict[str, type] = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,
@@ -341,7 +351,7 @@ def _build_value(tp: Any, value: Any, path: str, meta: dict, problems: list[str]
 def _build_item(tp: Any, value: Any, path: str, meta: dict, problems: list[str]) -> Any:
     if tp is StageConfig:
         kind = value.get("kind") if isinstance(value, dict) else None
-        if kind not in STAGE_KINDS:
+        if not isinstance(kind, str) or kind not in STAGE_KINDS:
             problems.append(f"{path}.kind: must be one of {list(STAGE_KINDS)}, got {kind!r}")
             return None
         tp = STAGE_KINDS[kind]
@@ -441,21 +451,54 @@ def _check_whole(config: Config, problems: list[str]) -> None:
                             f"so neighbouring pebbles touch, got {ring.pebble_spacing:g}")
 
 
+# A specimen has at least this many balls, and balls given by count fill at
+# least this fraction of the mould (a loose random packing is ~0.55: fewer balls
+# leave most of the mould empty and the test is no longer of a specimen).
+MIN_BALLS = 20
+MAX_BALLS = 20_000_000  # beyond any one machine's memory for the state and contact tables
+MIN_SOLID_FRACTION = 0.25
+
+
 def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
     """The sieve curve must be valid and the balls must fit the mould."""
     from . import grading  # pure numpy
 
     try:
         curve = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
-    except ValueError as err:
+        mean_volume = grading.mean_particle_volume(curve)
+    except (ValueError, ArithmeticError) as err:
         problems.append(f"specimen.grading: {err}")
         return
+    mould = math.pi * (0.5 * spec.diameter) * (0.5 * spec.diameter) * spec.mould_height
+    if not (mean_volume > 0 and math.isfinite(mean_volume) and math.isfinite(mould)):
+        problems.append(f"specimen.grading: sieve sizes x scale {spec.grading.scale:g} give no finite ball size")
+        return
     if spec.particle_count:
-        mould = 3.141592653589793 * (0.5 * spec.diameter) ** 2 * spec.mould_height
-        solid_fraction = spec.particle_count * grading.mean_particle_volume(curve) / mould
+        solid_fraction = spec.particle_count * mean_volume / mould
         if solid_fraction > 0.64:  # random close packing
             problems.append(f"specimen.particle_count: {spec.particle_count} balls of this grading fill "
                             f"{solid_fraction:.2f} of the mould; at most 0.64 (close packing) can fit")
+        elif solid_fraction < MIN_SOLID_FRACTION:
+            needed = int(MIN_SOLID_FRACTION * mould / mean_volume) + 1
+            problems.append(f"specimen.particle_count: {spec.particle_count} balls of this grading fill only "
+                            f"{solid_fraction:.3f} of the mould, too few to fill it (at least "
+                            f"{MIN_SOLID_FRACTION}: {needed} balls; 0 derives the count from the porosity)")
+    derived = (1.0 - spec.porosity) * mould / mean_volume
+    if not math.isfinite(derived):
+        problems.append(f"specimen.grading: balls of scale {spec.grading.scale:g} are too small to count in the mould")
+        return
+    count = spec.particle_count or int(round(derived))
+    if count > MAX_BALLS:
+        problems.append(f"specimen: {count:.3g} balls of this grading would fill a {spec.diameter * 1e3:g} mm x "
+                        f"{spec.mould_height * 1e3:g} mm mould; at most {MAX_BALLS:.0e}")
+    elif count < MIN_BALLS:
+        problems.append(f"specimen: {count} balls of this grading in a {spec.diameter * 1e3:g} mm x "
+                        f"{spec.mould_height * 1e3:g} mm mould; a specimen needs at least {MIN_BALLS}")
+    largest = spec.grading.scale * max(spec.grading.sieve_size)
+    if spec.diameter < 2.0 * largest or spec.mould_height < largest:
+        problems.append(f"specimen.diameter: a {spec.diameter * 1e3:g} mm x {spec.mould_height * 1e3:g} mm mould "
+                        f"cannot hold balls up to {largest * 1e3:.3g} mm across (needs a diameter of at least "
+                        "two and a height of at least one largest ball)")
 
 
 def _normalised(config: Config) -> Config:
@@ -563,7 +606,12 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> Config:
     """Load a TOML config file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
-        raise ConfigError([f"<file>: cannot read {path}: {err.strerror}"]) from None
+        raise ConfigError([f"<file>: cannot read {path}: {err.strerror or err}"]) from None
+    except UnicodeDecodeError as err:
+        raise ConfigError([f"<file>: {path} is not UTF-8 text (byte {err.start}: {err.reason}); "
+                           "a config is a TOML file"]) from None
+    except ValueError as err:  # e.g. a NUL byte in the path
+        raise ConfigError([f"<file>: cannot read {path!r}: {err}"]) from None
     return load_text(text, overrides)

@@ -140,11 +140,28 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
     )
 
 
-def critical_timestep(model: Model) -> float:
-    """sqrt(m/k) of the smallest ball against its stiffest contact [s] (pfc_formulas.md section 4), at the
-    model's initial radii (sqrt(m/k) scales with the radius)."""
-    r = model.initial_radius[: model.ball_count]
-    m = model.initial_mass[: model.ball_count]
-    emod = model.family_params[:, laws.EMOD].max()
-    kn = math.pi * emod * r  # the ball-facet form, the stiffest for a given radius
-    return float(np.min(np.sqrt(m / kn)))
+def critical_timestep(model: Model, scale: float = 1.0) -> float:
+    """sqrt(m/k) of the smallest ball on the stiffest contact it can form [s], at ``1/scale`` times
+    its initial radius (a specimen starts at a reduced radius: pass its initial scale).
+
+    Only the families the run can form count (pfc_formulas.md section 4,
+    kn = pi E r_min^2 / L): ball-ball between two of the smallest balls
+    (pi E r / 2), ball-facet when there are planes (pi E r), ball-pebble when
+    there are rings (pi E min(r, rp)^2 / (r + rp); a smooth ring face pi E r).
+    sqrt(m/k) grows with the radius (m ~ r^3, k ~ r).
+    """
+    b = model.ball_count
+    smallest = int(np.argmin(model.initial_radius[:b]))
+    r = float(model.initial_radius[smallest]) / scale
+    mass = float(model.initial_mass[smallest]) / scale**3
+    emod = model.family_params[:, laws.EMOD]
+    stiffness = [math.pi * emod[BALL_BALL] * r / 2.0] if b > 1 else []
+    if model.facet_count:
+        stiffness.append(math.pi * emod[BALL_FACET] * r)
+    if model.rings is not None:
+        if model.rings.smooth:
+            stiffness.append(math.pi * emod[BALL_PEBBLE] * r)
+        else:
+            rp = float(model.rings.pebble_radius)
+            stiffness.append(math.pi * emod[BALL_PEBBLE] * min(r, rp) ** 2 / (r + rp))
+    return math.sqrt(mass / max(stiffness)) if stiffness else math.inf
