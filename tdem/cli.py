@@ -75,7 +75,8 @@ def _run(args: argparse.Namespace) -> int:
             writer.close()
             return EXIT_BAD_CONFIG
         recorder = sink_types.Recorder()
-        sinks.append(sink_types.SeriesSink(writer, recorder, config.output.snapshot_every))
+        sinks.append(sink_types.SeriesSink(writer, recorder, config.output.snapshot_every,
+                                               snapshot_at_strain=config.output.snapshot_at_strain))
         sinks += _viz_sinks(config, args, out, spec, recorder)
     else:
         sim, spec = simulation.from_config(config), None

@@ -245,6 +245,9 @@ class OutputConfig:
 
     trajectory: bool = _f(True, doc="record positions/velocities/spins of listed balls at each record")
     snapshot_every: int = _f(0, min=0, doc="steps between /snapshots groups; 0 = only at stage ends")
+    snapshot_at_strain: tuple[float, ...] = _f((), gt=0.0, doc="shear strains [-] at which the shear stage also "
+                                                 "writes a /snapshots group (first record at or past each), "
+                                                 "for tdem report's roses and profiles, e.g. [0.05, 0.15, 0.2, 0.4]")
 
 
 STAGE_KINDS: dict[str, type] = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,

@@ -13,6 +13,35 @@ import numpy as np
 
 from . import __version__
 
+# The `units` attribute of every /series, /snapshots and /trajectory dataset
+# (SI, design.md conventions; "1" for dimensionless numbers and indices, "deg"
+# only for derived angles whose name ends in _deg). Readers fall back to this
+# table for files written before the attribute existed.
+UNITS: dict[str, str] = {
+    # /series
+    "time": "s", "step": "1", "stage": "1",
+    "shear_strain": "1", "shear_strain_x": "1", "shear_strain_y": "1",
+    "vertical_stress": "Pa", "shear_stress": "Pa", "shear_stress_x": "Pa", "shear_stress_y": "Pa",
+    "stress_ratio": "1", "volumetric_strain": "1", "height": "m", "porosity": "1",
+    "coordination_number": "1", "psi_deg": "deg", "xi_deg": "deg", "measure_stress": "Pa",
+    "sigma_1": "Pa", "sigma_2": "Pa", "sigma_3": "Pa", "xi_boundary_deg": "deg",
+    "force_orientation_deg": "deg",
+    # /snapshots/<step> and /trajectory
+    "position": "m", "radius": "m", "velocity": "m/s", "angular_velocity": "rad/s", "displacement": "m",
+    "ring_position": "m", "contact_pairs": "1", "contact_force": "N", "contact_normal": "1",
+    "contact_point": "m",
+}
+
+
+def units_of(name: str, dataset=None) -> str:
+    """Unit of a results.h5 dataset: its `units` attribute, else UNITS, else "" (unknown)."""
+    if dataset is not None and "units" in dataset.attrs:
+        value = dataset.attrs["units"]
+        return value.decode() if isinstance(value, bytes) else str(value)
+    if name in UNITS:
+        return UNITS[name]
+    return "deg" if name.endswith("_deg") else ""
+
 
 class ResultsWriter:
     """Writes DIR/results.h5: /series, /trajectory, /snapshots and root attributes."""
@@ -33,6 +62,7 @@ class ResultsWriter:
             group.create_dataset(name, shape=(0, *value.shape), maxshape=(None, *value.shape),
                                  dtype=value.dtype, chunks=(max(1, min(64, 2**20 // max(value.nbytes, 1))),
                                                             *value.shape))
+            group[name].attrs["units"] = units_of(name)
         data = group[name]
         data.resize(data.shape[0] + 1, axis=0)
         data[-1] = value
@@ -62,6 +92,7 @@ class ResultsWriter:
         snap = group.create_group(name)
         for key, value in datasets.items():
             snap.create_dataset(key, data=np.asarray(value), compression="gzip", compression_opts=1)
+            snap[key].attrs["units"] = units_of(key)
         for key, value in attrs.items():
             snap.attrs[key] = value
         self.file.flush()

@@ -47,11 +47,13 @@ class Recorder:
 class SeriesSink:
     """Appends /series rows and writes /snapshots/<step> every `snapshot_every` steps and at stage ends."""
 
-    def __init__(self, writer, recorder: Recorder, snapshot_every: int):
+    def __init__(self, writer, recorder: Recorder, snapshot_every: int, *, snapshot_at_strain=()):
         self.writer = writer
         self.recorder = recorder
         self.snapshot_every = snapshot_every
         self._last_snapshot = 0
+        # Shear strains [-] still waiting for their snapshot, ascending.
+        self._pending_strains = sorted(float(g) for g in snapshot_at_strain)
 
     def record(self, run, stage_index: int) -> None:
         self.recorder.update(run)
@@ -65,6 +67,13 @@ class SeriesSink:
         # crossing of the next multiple of snapshot_every rather than equality.
         if self.snapshot_every and step // self.snapshot_every > self._last_snapshot // self.snapshot_every:
             self._snapshot(run, stage_index)
+        elif self._pending_strains and run.stage_names[stage_index] == "shear" \
+                and m.values["shear_strain"] >= self._pending_strains[0]:
+            self._snapshot(run, stage_index)
+        if run.stage_names[stage_index] == "shear":
+            # One snapshot serves every target it passed (a coarse record interval).
+            gamma = m.values["shear_strain"]
+            self._pending_strains = [g for g in self._pending_strains if g > gamma]
 
     def stage_end(self, run, stage_index: int) -> None:
         self.recorder.update(run)
