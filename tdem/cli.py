@@ -1,4 +1,5 @@
-"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem render RUN_DIR``.
+"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem render RUN_DIR``,
+``tdem report RUN_DIR``, ``tdem summarize RUN_DIR``, ``tdem export RUN_DIR``.
 
 Exit codes (design.md output contract): 0 success, 2 bad config (the message
 names the key), 1 a run that failed (the message names stage, step and cause),
@@ -135,7 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view")
     render.add_argument("--fps", type=float, default=5.0)
     render.add_argument("--resolution", default="1280x720", help="WIDTHxHEIGHT")
+    _add_report_parsers(sub)
     args = parser.parse_args(argv)
+    if args.command in ("report", "summarize", "export"):
+        return _report(args)
     if args.command == "run":
         if args.rerun and (args.rerun[0] not in ("save", "serve", "connect")
                            or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
@@ -183,6 +187,58 @@ def _render(args: argparse.Namespace) -> int:
         print(f"tdem: {len(paths)} {view} frames in {Path(args.run_dir) / 'frames'}")
     for view, path in output.animations.items():
         print(f"tdem: animation {path}")
+    return EXIT_OK
+
+
+def _add_report_parsers(sub) -> None:
+    """``tdem report``, ``tdem summarize`` and ``tdem export`` (read results.h5 only; no Taichi)."""
+    report = sub.add_parser("report", help="figures, summary.json and summary.md in RUN_DIR/report/ "
+                                           "(or several runs overlaid with --compare OUT)")
+    report.add_argument("run_dir", nargs="+", help="directories holding results.h5 (a run in progress too)")
+    report.add_argument("--at", default="5,15,20,40", help="shear strains [%%] for the table, roses and profiles")
+    report.add_argument("--compare", metavar="OUT", help="overlay the runs' curves in directory OUT")
+    summarize = sub.add_parser("summarize", help="print a run's headline numbers (those of summary.json)")
+    summarize.add_argument("run_dir", help="a directory holding results.h5")
+    summarize.add_argument("--at", default="5,15,20,40", help="shear strains [%%]")
+    export = sub.add_parser("export", help="ParaView (XDMF, VTK) and CSV files beside results.h5 "
+                                           "(no flag: all three)")
+    export.add_argument("run_dir", help="a directory holding results.h5")
+    export.add_argument("--xdmf", action="store_true", help="results.xdmf pointing into results.h5 (no copy)")
+    export.add_argument("--vtk", action="store_true", help="vtk/*.vtp per snapshot and snapshots.pvd")
+    export.add_argument("--csv", action="store_true", help="series.csv, a header naming each column and unit")
+
+
+def _report(args: argparse.Namespace) -> int:
+    """report / summarize / export; bad input (exit 2) is one line naming the problem."""
+    from .report import ReportError
+
+    try:
+        if args.command == "export":
+            from .export import export
+
+            for path in export(args.run_dir, xdmf=args.xdmf, vtk=args.vtk, csv=args.csv):
+                print(f"tdem: wrote {path}")
+            return EXIT_OK
+        from . import report
+
+        at = report.parse_at(args.at)
+        if args.command == "summarize":
+            sys.stdout.write(report.summary_text(report.summarize(report.read_run(args.run_dir), at)))
+            return EXIT_OK
+        if args.compare:
+            written, notes = report.compare(args.run_dir, args.compare, at=at)
+        elif len(args.run_dir) > 1:
+            print("tdem: report: several runs need --compare OUT", file=sys.stderr)
+            return EXIT_BAD_CONFIG
+        else:
+            written, notes = report.report(args.run_dir[0], at=at)
+    except ReportError as err:
+        print(f"tdem: {args.command}: {err}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    for path in written:
+        print(f"tdem: wrote {path}")
+    for note in notes:
+        print(f"tdem: note: {note}", file=sys.stderr)
     return EXIT_OK
 
 
