@@ -1,4 +1,5 @@
-"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem config``, ``tdem render RUN_DIR``.
+"""Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem config``, ``tdem render RUN_DIR``,
+``tdem report RUN_DIR``, ``tdem summarize RUN_DIR``, ``tdem export RUN_DIR``.
 
 Exit codes (scripts can trust them):
   0    done
@@ -95,6 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view")
     render.add_argument("--fps", type=float, default=5.0)
     render.add_argument("--resolution", default="1280x720", help="WIDTHxHEIGHT")
+    _add_report_parsers(sub)
     return parser
 
 
@@ -111,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             return _run(args, interrupts, context)
         if args.command == "config":
             return _show_config(args)
+        if args.command in ("report", "summarize", "export"):
+            return _report(args)
         context["dir"] = args.run_dir
         return _render(args)
     except Interrupted as stop:
@@ -167,6 +171,58 @@ def _internal_error(err: BaseException, context: dict) -> int:
     message = str(err).splitlines()[0] if str(err) else ""
     print(f"tdem: internal error: {type(err).__name__}: {message} ({where})", file=sys.stderr)
     return EXIT_INTERNAL
+
+
+def _add_report_parsers(sub) -> None:
+    """``tdem report``, ``tdem summarize`` and ``tdem export`` (read results.h5 only; no Taichi)."""
+    report = sub.add_parser("report", help="figures, summary.json and summary.md in RUN_DIR/report/ "
+                                           "(or several runs overlaid with --compare OUT)")
+    report.add_argument("run_dir", nargs="+", help="directories holding results.h5 (a run in progress too)")
+    report.add_argument("--at", default="5,15,20,40", help="shear strains [%%] for the table, roses and profiles")
+    report.add_argument("--compare", metavar="OUT", help="overlay the runs' curves in directory OUT")
+    summarize = sub.add_parser("summarize", help="print a run's headline numbers (those of summary.json)")
+    summarize.add_argument("run_dir", help="a directory holding results.h5")
+    summarize.add_argument("--at", default="5,15,20,40", help="shear strains [%%]")
+    export = sub.add_parser("export", help="ParaView (XDMF, VTK) and CSV files beside results.h5 "
+                                           "(no flag: all three)")
+    export.add_argument("run_dir", help="a directory holding results.h5")
+    export.add_argument("--xdmf", action="store_true", help="results.xdmf pointing into results.h5 (no copy)")
+    export.add_argument("--vtk", action="store_true", help="vtk/*.vtp per snapshot and snapshots.pvd")
+    export.add_argument("--csv", action="store_true", help="series.csv, a header naming each column and unit")
+
+
+def _report(args: argparse.Namespace) -> int:
+    """report / summarize / export; bad input (exit 2) is one line naming the problem."""
+    from .report import ReportError
+
+    try:
+        if args.command == "export":
+            from .export import export
+
+            for path in export(args.run_dir, xdmf=args.xdmf, vtk=args.vtk, csv=args.csv):
+                print(f"tdem: wrote {path}")
+            return EXIT_OK
+        from . import report
+
+        at = report.parse_at(args.at)
+        if args.command == "summarize":
+            sys.stdout.write(report.summary_text(report.summarize(report.read_run(args.run_dir), at)))
+            return EXIT_OK
+        if args.compare:
+            written, notes = report.compare(args.run_dir, args.compare, at=at)
+        elif len(args.run_dir) > 1:
+            print("tdem: report: several runs need --compare OUT", file=sys.stderr)
+            return EXIT_BAD_CONFIG
+        else:
+            written, notes = report.report(args.run_dir[0], at=at)
+    except ReportError as err:
+        print(f"tdem: {args.command}: {err}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    for path in written:
+        print(f"tdem: wrote {path}")
+    for note in notes:
+        print(f"tdem: note: {note}", file=sys.stderr)
+    return EXIT_OK
 
 
 def entry() -> None:

@@ -260,6 +260,9 @@ class OutputConfig:
     checkpoint_every: int = _f(20000, min=0, doc="steps between checkpoints in DIR/checkpoints (the last two "
                                                  "are kept; also at each stage end and on interruption); 0 = "
                                                  "only those")
+    snapshot_at_strain: tuple[float, ...] = _f((), gt=0.0, doc="shear strains [-] at which the shear stage also "
+                                                 "writes a /snapshots group (first record at or past each), "
+                                                 "for tdem report's roses and profiles, e.g. [0.05, 0.15, 0.2, 0.4]")
 
 
 STAGE_KINDS: dict[str, type] = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,

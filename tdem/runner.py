@@ -442,7 +442,8 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
     try:
         if spec is not None:
             recorder = sink_types.Recorder()
-            series = sink_types.SeriesSink(writer, recorder, config.output.snapshot_every)
+            series = sink_types.SeriesSink(writer, recorder, config.output.snapshot_every,
+                                           snapshot_at_strain=config.output.snapshot_at_strain)
             series.checkpoint_key = "series"
             sinks.append(series)
             step = int(source[1]["step"]) if source else 0
