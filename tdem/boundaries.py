@@ -31,7 +31,7 @@ import taichi as ti
 
 from . import laws
 from .laws import BALL_FACET, BALL_PEBBLE
-from .storage import F1, F2, I2, RADIUS, REF, V1, V2, V3, View, X, scalars, vectors
+from .storage import F1, F2, I2, RADIUS, REF, RINGS_FREE, V1, V2, V3, View, X, scalars, vectors
 from .storage import V as VEL
 from .neighbors import FORCE as SLOT_FORCE
 
@@ -217,15 +217,16 @@ def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, ball_count: ti.i32, cap: ti.i32, o
                 load -= fv[i, cap, FORCE][2]
                 stiffness += math.pi * emod * ps[RADIUS, i]
         block_load[block, 0] = vec3(load, stiffness, 0.0)
-    total_load = 0.0
-    total_stiffness = 0.0
     ti.loop_config(serialize=True)
-    for block in range(blocks):
-        total_load += block_load[block, 0][0]
-        total_stiffness += block_load[block, 0][1]
-    out[0] = total_load
-    out[1] = total_stiffness
-    out[2] = fg[cap, POINT][2] - fg[other_cap, POINT][2]
+    for _ in range(1):  # one serial task: its locals never cross a task boundary (SPIR-V backends)
+        total_load = 0.0
+        total_stiffness = 0.0
+        for block in range(blocks):
+            total_load += block_load[block, 0][0]
+            total_stiffness += block_load[block, 0][1]
+        out[0] = total_load
+        out[1] = total_stiffness
+        out[2] = fg[cap, POINT][2] - fg[other_cap, POINT][2]
 
 
 class Rings:
@@ -275,7 +276,7 @@ class PebbleRings(Rings):
     @staticmethod
     @ti.func
     def advance(pv: V2, rv: V2, sv: V3, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
-                ring_count: ti.i32, per_ring: ti.i32, rings_free: ti.f64, alpha: ti.f64, dt: ti.f64):
+                ring_count: ti.i32, per_ring: ti.i32, control: F1, alpha: ti.f64, dt: ti.f64):
         width = sv.shape[1]
         for r in range(ring_count):
             force = vec3(0.0)
@@ -285,7 +286,7 @@ class PebbleRings(Rings):
                     flat = rev[q, 1 + k]
                     force += sv[flat // width, flat % width, SLOT_FORCE]
             rv[r, LOAD] = force
-            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], rings_free, alpha, dt)
+            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], control[RINGS_FREE], alpha, dt)
             rv[r, VELOCITY] = v
             rv[r, POSITION] += v * dt
         max_displacement_sq = 0.0
@@ -357,7 +358,7 @@ class SmoothRings(Rings):
     @staticmethod
     @ti.func
     def advance(rv: V2, bv: V2, bi: I2, block: V2, ring_mass: F1, ball_count: ti.i32, ring_count: ti.i32,
-                rings_free: ti.f64, alpha: ti.f64, dt: ti.f64):
+                control: F1, alpha: ti.f64, dt: ti.f64):
         blocks = (ball_count + BLOCK - 1) // BLOCK
         for pair in range(blocks * ring_count):
             b = pair // ring_count
@@ -372,7 +373,7 @@ class SmoothRings(Rings):
             for b in range(blocks):
                 force += block[b, r]
             rv[r, LOAD] = force
-            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], rings_free, alpha, dt)
+            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], control[RINGS_FREE], alpha, dt)
             rv[r, VELOCITY] = v
             rv[r, POSITION] += v * dt
 

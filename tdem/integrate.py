@@ -14,7 +14,7 @@ gravity included in F, v the last mid-step velocity.
 import taichi as ti
 
 from .boundaries import damped
-from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I2, INERTIA, MASS, NET_FORCE, RADIUS, REF, V2, V3, W, X
+from .storage import GRAVITY, BALL_FORCE, BALL_TORQUE, F1, F2, I2, INERTIA, MASS, NET_FORCE, RADIUS, REF, V2, V3, W, X
 from .storage import V as VEL
 from .neighbors import FORCE, TORQUE
 
@@ -22,7 +22,7 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, gravity: vec3, ball_count: ti.i32,
+def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, control: F1, ball_count: ti.i32,
                          alpha: ti.f64, dt: ti.f64):
     """Sum each ball's loads in a fixed order (own sums, then its reverse slots ascending), then integrate it.
 
@@ -36,6 +36,7 @@ def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, gravity: v
     max_displacement_sq = 0.0
     max_speed_sq = 0.0
     for j in range(ball_count):
+        gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
         force = pv[BALL_FORCE, j]
         torque = pv[BALL_TORQUE, j]
         for k in range(rev[j, 0]):

@@ -195,12 +195,17 @@ def build_reverse(count: I1, si: I3, ball_count: ti.i32, particle_count: ti.i32,
     capacity = rev.shape[1] - 1
     for q in range(particle_count):
         rev[q, 0] = 0
-    for i in range(ball_count):
-        for k in range(count[i]):
+    # One thread per slot, not a loop over each row's count: Mesa's CPU Vulkan
+    # driver loses atomic increments made inside loops whose trip count differs
+    # between threads (the order is restored by the sort below either way).
+    for flat in range(ball_count * width):
+        i = flat // width
+        k = flat % width
+        if k < count[i]:
             q = si[i, k, PARTNER]
             m = ti.atomic_add(rev[q, 0], 1)
             if m < capacity:
-                rev[q, 1 + m] = i * width + k
+                rev[q, 1 + m] = flat
     most = 0
     for q in range(particle_count):
         ti.atomic_max(most, rev[q, 0])

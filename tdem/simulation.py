@@ -23,7 +23,7 @@ from .config import Config
 from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, I3, MASS, RADIUS, V1, V2, V3, W, X
 from .storage import V as VEL
 from .model import Model, build_model
-from .state import GRAVITY, RINGS_FREE, Control, State
+from .state import Control, State
 
 MAX_CHECK_INTERVAL = 20
 vec3 = ti.math.vec3
@@ -57,15 +57,16 @@ def step_kernel(law_key: ti.template(), ring_kind: ti.template(), pv: V2, ps: F2
                                                  ring_radius, dt, i, xi, vi, wi, ri, mi, force, torque)
         pv[BALL_FORCE, i] = force
         pv[BALL_TORQUE, i] = torque
-    gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
-    integrate.gather_and_integrate(pv, ps, sv, rev, motion, gravity, ball_count, alpha, dt)
+    # Control values are read inside the loops that use them: a kernel-scope local
+    # computed from an ndarray between two loops does not reach the second loop on
+    # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
+    integrate.gather_and_integrate(pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
     boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
     if ti.static(ring_kind == boundaries.PebbleRings.kind):
         boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
-                                       pebbles_per_ring, control[RINGS_FREE], alpha, dt)
+                                       pebbles_per_ring, control, alpha, dt)
     if ti.static(ring_kind == boundaries.SmoothRings.kind):
-        boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control[RINGS_FREE],
-                                       alpha, dt)
+        boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, alpha, dt)
 
 
 class Simulation:

@@ -12,13 +12,11 @@ import taichi as ti
 
 from . import laws, storage
 from .boundaries import boundaries_for
-from .storage import (BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X, View,
+from .storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X, View,
                      scalars, vectors)
 from .model import Model
 from .neighbors import ContactSlots, ReverseList
 
-# Control.values (f64): gravity x, y, z [m/s^2], rings free (1.0) or held (0.0).
-GRAVITY, RINGS_FREE = 0, 3
 
 
 class State:

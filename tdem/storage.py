@@ -24,6 +24,8 @@ vec3 = ti.math.vec3
 # Last index of State.pv (vec3, one column per particle quantity) and State.ps (f64).
 X, V, W, REF, BALL_FORCE, BALL_TORQUE, NET_FORCE = range(7)
 RADIUS, MASS, INERTIA = range(3)
+# Control.values (f64): gravity x, y, z [m/s^2], rings free (1.0) or held (0.0).
+GRAVITY, RINGS_FREE = 0, 3
 V1 = ti.types.ndarray(dtype=vec3, ndim=1)
 V2 = ti.types.ndarray(dtype=vec3, ndim=2)
 V3 = ti.types.ndarray(dtype=vec3, ndim=3)

@@ -1,0 +1,162 @@
+"""The GPU code path agrees with the CPU: the same scenes on arch=vulkan and arch=cpu.
+
+Taichi's Vulkan backend compiles the SPIR-V a GPU runs; on these machines
+Mesa's CPU driver (lavapipe, Debian's mesa-vulkan-drivers, which .ci/run
+installs) executes it. Each test runs a worker process per arch (Taichi holds
+one arch per process) and compares what they export. The tests skip, saying
+why, where no Vulkan device exists.
+
+Tolerances: both arches evaluate the same f64 expressions; they may round a
+few operations differently (fused multiply-adds, square roots), an ulp or so
+(1e-16 relative) per step, which contacts amplify. Over the short, calm runs
+below the observed differences are at most about 2e-15 relative; the bounds,
+1e-9 of each quantity's scale, sit six decades above that and far below any
+physical difference (a wrong law term or a lost contact moves them by 1e-3
+or more).
+"""
+
+import subprocess
+import sys
+import textwrap
+
+import h5py
+import numpy as np
+import pytest
+
+import scenes
+from test_determinism import box_scene_toml
+
+pytestmark = pytest.mark.slow
+RTOL = 1e-9
+
+PROBE = "import taichi as ti; ti.init(arch=ti.vulkan, log_level=ti.ERROR); print(ti.lang.impl.current_cfg().arch)"
+
+
+@pytest.fixture(scope="module")
+def vulkan():
+    probe = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=300)
+    if "vulkan" not in probe.stdout:
+        pytest.skip("no Vulkan device here (install Debian's mesa-vulkan-drivers for Mesa's CPU driver)")
+    return True
+
+
+def run_cli(config_path, out, arch):
+    proc = subprocess.run([sys.executable, "-m", "tdem.cli", "run", str(config_path), "--out", str(out),
+                           "--set", f"simulation.arch={arch}"], capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return h5py.File(out / "results.h5", "r")
+
+
+def assert_close(a, b, name):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    assert a.shape == b.shape, name
+    scale = max(float(np.abs(a).max()), 1e-300)
+    assert float(np.abs(a - b).max()) <= RTOL * scale, f"{name}: {np.abs(a - b).max():.3e} of scale {scale:.3e}"
+
+
+def test_explicit_balls_agree_with_cpu(vulkan, tmp_path):
+    """A 40-ball box of six walls (friction, rolling resistance, dashpots, gravity, local damping): every
+    recorded position, velocity and spin of 300 steps."""
+    case = tmp_path / "box.toml"
+    case.write_text(box_scene_toml(n=40, seed=5, steps=300, record_every=50))
+    cpu, gpu = (run_cli(case, tmp_path / arch, arch) for arch in ("cpu", "vulkan"))
+    assert gpu.attrs["arch"] == "vulkan"
+    for name in ("position", "velocity", "angular_velocity"):
+        assert_close(cpu["trajectory"][name][()], gpu["trajectory"][name][()], name)
+    assert not np.array_equal(cpu["trajectory"]["angular_velocity"][-1], 0.0)  # contacts did act
+
+
+def test_two_ball_impact_restitution_on_vulkan(vulkan, tmp_path):
+    """A damped head-on impact ends at the closed-form restitution on the GPU path too."""
+    beta, speed, r = 0.3, 0.1, 1.0e-3
+    mass = float(scenes.sphere_mass(r))
+    kn = scenes.kn_ball_ball(1.0e8, r, r)
+    _, omega_d = scenes.damped_oscillator(kn, 0.5 * mass, beta)
+    dt = np.pi / omega_d / 200
+    case = tmp_path / "impact.toml"
+    case.write_text(scenes.two_ball_toml(r, r, 3.3 * speed * dt, speed, dt=dt, steps=400, record_every=400,
+                                         ball_ball=scenes.family(emod=1.0e8, dp_nratio=beta)))
+    gpu = run_cli(case, tmp_path / "vulkan", "vulkan")
+    v = gpu["trajectory"]["velocity"][-1]
+    assert (v[1, 0] - v[0, 0]) / speed == pytest.approx(scenes.restitution(beta), rel=2.0 / 200)
+
+
+TINY = """
+[simulation]
+dt = 1.0e-6
+seed = 3
+[specimen]
+diameter = 0.020
+mould_height = 0.010
+particle_count = 300
+porosity = 0.40
+[servo]
+max_velocity = 0.2
+every = 2
+[[stages]]
+kind = "generate"
+increments = 3
+cycles = 200
+overlap_tolerance = 0.05
+record_every = 200
+[[stages]]
+kind = "settle"
+ratio = 0.1
+record_every = 200
+[[stages]]
+kind = "shear"
+strain_rate = 20.0
+target_strain = 0.004
+stress = 20.0e3
+record_every = 100
+"""
+
+# Continue a specimen from exported arrays on one arch and export again.
+WORKER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from tdem import runtime
+    runtime.init(sys.argv[1])
+    from tdem import config, specimen
+    cfg = config.load(sys.argv[2])
+    sim, spec = specimen.build_specimen(cfg)
+    sim.import_arrays(dict(np.load(sys.argv[3])))
+    sim.step(int(sys.argv[5]))
+    out = sim.export_arrays()
+    out["facet_loads"] = sim.facet_loads()
+    out["cap_state"] = np.array(sim.cap_state(specimen.CAP_TOP, specimen.CAP_BOTTOM, 4.0e7))
+    np.savez(sys.argv[4], **out)
+""")
+
+
+def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
+    """A tiny specimen mid-shear (pebble rings free, bottom cap moving, top cap servoed, gravity) continued
+    300 steps from the same state on each arch: positions, velocities, spins, contact history, ring and
+    cap motion, cap loads and the servo's read-back agree."""
+    from tdem import config, specimen, stages
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    cfg = config.load(path)
+    sim, spec = specimen.build_specimen(cfg)
+    run = stages.Run(sim=sim, sinks=[], stage_names=("generate", "settle", "shear"), config=cfg, specimen=spec)
+    stages.run_stages(run, stages.build_stages(cfg))
+    assert sim.control.rings_free and np.any(sim.control.facet_velocity[specimen.CAP_BOTTOM])
+    start = tmp_path / "start.npz"
+    np.savez(start, **sim.export_arrays())
+    worker = tmp_path / "worker.py"
+    worker.write_text(WORKER)
+    results = {}
+    for arch in ("cpu", "vulkan"):
+        out = tmp_path / f"{arch}.npz"
+        proc = subprocess.run([sys.executable, str(worker), arch, str(path), str(start), str(out), "300"],
+                              capture_output=True, text=True, timeout=1200)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        results[arch] = dict(np.load(out))
+    cpu, gpu = results["cpu"], results["vulkan"]
+    assert not np.array_equal(cpu["ring_position"], np.load(start)["ring_position"])  # the rings moved
+    for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
+                 "cap_state", "slots_shear", "slots_roll"):
+        assert_close(cpu[name], gpu[name], name)
+    assert np.array_equal(cpu["slots_active"] * (cpu["slots_count"][:, None] > np.arange(cpu["slots_active"].shape[1])),
+                          gpu["slots_active"] * (gpu["slots_count"][:, None] > np.arange(gpu["slots_active"].shape[1])))
