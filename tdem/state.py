@@ -22,11 +22,11 @@ from .neighbors import ContactSlots, ReverseList
 class State:
     """Positions, velocities, spins, sizes and contact history of one run.
 
-    pv: (P, 7) vec3 f64: [X] position [m], [V] velocity (mid-step) [m/s], [W]
+    pv: (7, P) vec3 f64: [X] position [m], [V] velocity (mid-step) [m/s], [W]
     spin [rad/s], [REF] position at the last neighbour rebuild, [BALL_FORCE],
     [BALL_TORQUE] the contact loop's ball-side sums, [NET_FORCE] the last
     undamped resultant incl. gravity [N] (balls only).
-    ps: (P, 3) f64: [RADIUS] [m], [MASS] [kg], [INERTIA] [kg m^2], current values
+    ps: (3, P) f64: [RADIUS] [m], [MASS] [kg], [INERTIA] [kg m^2], current values
     (radius expansion grows them).
     motion: (2,) f64 max displacement since rebuild, max speed since last check.
     slots: the ball-ball/ball-pebble contact list; reverse: its partner index

@@ -3,9 +3,11 @@
 A kernel launch on the CPU backend costs about 7 us for every ndarray
 argument (Taichi checks and sets each one from Python), and a vector-valued
 scalar argument about 30 us, so the solver packs related quantities into one
-ndarray with the quantity as the last index (``pv[i, X]`` is ball i's
-position; what one particle or slot needs sits together in memory) and
-passes control values through a small f64 array. Kernels over
+ndarray and passes control values through a small f64 array. Particle
+arrays are quantity-major (``pv[X, i]`` is particle i's position: the
+positions of neighbouring particles, which the contact loop reads, sit
+together); slot and contact arrays are slot-major (``sv[i, k, FORCE]``: what
+the gather reads of one slot, its force and torque, sits together). Kernels over
 ndarrays compile once per process (and are kept by Taichi's offline cache
 across processes) whatever the scene size, unlike kernels specialised on
 fields, which recompile for every new set of fields.
@@ -21,7 +23,7 @@ import taichi as ti
 
 vec3 = ti.math.vec3
 
-# Last index of State.pv (vec3, one column per particle quantity) and State.ps (f64).
+# Leading index of State.pv (vec3, one row per particle quantity) and State.ps (f64).
 X, V, W, REF, BALL_FORCE, BALL_TORQUE, NET_FORCE = range(7)
 RADIUS, MASS, INERTIA = range(3)
 # Control.values (f64): gravity x, y, z [m/s^2], rings free (1.0) or held (0.0).
@@ -51,8 +53,9 @@ def scalars(dtype, *shape: int) -> ti.Ndarray:
 
 
 class View:
-    """One quantity of a packed ndarray: the entries whose last index (before a vector's
-    components) is ``column``, ``array[:, cols]``, or the whole array."""
+    """One quantity of a packed ndarray: ``array[row]`` (quantity-major arrays), the entries whose
+    last index (before a vector's components) is ``column`` (slot-major arrays), ``array[:, cols]``,
+    or the whole array."""
 
     def __init__(self, array: ti.Ndarray, column: int | None = None, cols: slice | int | None = None, *,
                  row: int | None = None):
@@ -87,11 +90,10 @@ class View:
         self.array.from_numpy(whole)
 
 
-def load(target: ti.Ndarray, values: np.ndarray, row: int | None = None) -> None:
-    """Copy ``values`` into the leading entries of ``target`` (or of its ``row``); the rest is kept."""
+def load(target: ti.Ndarray, values: np.ndarray) -> None:
+    """Copy ``values`` into the leading entries of ``target``; the rest is kept."""
     whole = target.to_numpy()
-    part = whole if row is None else whole[row]
     values = np.asarray(values)
     if values.size:
-        part[tuple(slice(0, n) for n in values.shape)] = values
+        whole[tuple(slice(0, n) for n in values.shape)] = values
     target.from_numpy(whole)
