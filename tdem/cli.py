@@ -32,6 +32,7 @@ import os  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import traceback  # noqa: E402
+import warnings  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -62,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="tdem", description=__doc__.splitlines()[0],
                      epilog="exit codes: 0 done, 1 run failed, 2 bad input, 3 internal error, "
                             "130/143/129 SIGINT/SIGTERM/SIGHUP", formatter_class=argparse.RawDescriptionHelpFormatter)
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"tdem {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = sub.add_parser("run", help="run a config (no config: the embedded quick case)")
     run.add_argument("config", nargs="?", help="TOML config file")
@@ -76,24 +80,39 @@ def _parser() -> argparse.ArgumentParser:
                      help="start from the state at the end of --stage NAME of another run (same specimen)")
     run.add_argument("--stage", metavar="NAME", help="with --from: the stage whose end state to start from")
     run.add_argument("--force", action="store_true", help="run even with a time step above the safe fraction")
-    run.add_argument("--rerun", nargs="+", metavar=("MODE", "URL"),
+    viz = run.add_argument_group("viewing (each flag is a shorthand for --set viz.KEY=VALUE, so it is checked "
+                                 "like the config and stored with it)")
+    viz.add_argument("--rerun", nargs="+", metavar=("MODE", "URL"),
                      help="rerun logging: 'save' (DIR/tdem.rrd), 'serve' (gRPC on 127.0.0.1, also saves) "
                           "or 'connect URL' (falls back to saving if nothing answers)")
-    run.add_argument("--rerun-port", type=int, help="port for --rerun serve (default viz.rerun_port)")
-    run.add_argument("--log-every", type=int, help="steps between rerun logs (default viz.log_every)")
-    run.add_argument("--frame-every", type=int, help="steps between PNG frames in DIR/frames, 0 none "
-                                                      "(default viz.frame_every)")
-    run.add_argument("--color-by", choices=("displacement", "velocity", "stage"),
-                     help="particle colour in rerun and frames (default viz.color_by)")
-    run.add_argument("--forces", choices=("all", "above_mean", "none"),
-                     help="which contact forces rerun logs (default viz.forces)")
+    viz.add_argument("--rerun-port", type=int, help="port for --rerun serve (viz.rerun_port, default 9877)")
+    viz.add_argument("--serve-linger", type=float, metavar="SECONDS",
+                     help="--rerun serve: keep serving this long after the run (viz.serve_linger, default 600)")
+    viz.add_argument("--log-every", type=int, help="steps between rerun logs of the 3-D scene (viz.log_every)")
+    viz.add_argument("--frame-every", type=int, help="steps between PNG frames in DIR/frames, 0 none "
+                                                      "(viz.frame_every)")
+    viz.add_argument("--color-by", choices=("displacement", "velocity", "stage"),
+                     help="particle colour in rerun and frames (viz.color_by)")
+    viz.add_argument("--color-range", metavar="LO,HI",
+                     help="fixed colour-bar range of frames in m (m/s for velocity) (viz.color_range)")
+    viz.add_argument("--forces", choices=("all", "above_mean", "none"),
+                     help="which contact forces rerun logs (viz.forces)")
     show = sub.add_parser("config", help="print the effective config as TOML, every key resolved")
     show.add_argument("config", nargs="?", help="TOML config file (default: the embedded quick case)")
     show.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                       help="override a config value, as for tdem run")
     render = sub.add_parser("render", help="render PNG frames (and an animation) from a run's snapshots")
     render.add_argument("run_dir", help="a directory holding results.h5")
-    render.add_argument("--animate", action="store_true", help="also assemble an animation per view")
+    render.add_argument("--view", action="append", choices=("cutaway", "forces", "slice", "all"),
+                        help="view to render (repeat for several; default all three)")
+    render.add_argument("--color-by", default="displacement", choices=("displacement", "velocity", "radius"),
+                        help="particle colour of the cut-away view (default displacement)")
+    render.add_argument("--color-range", metavar="LO,HI",
+                        help="colour-bar range in m (m/s, m for radius); default: the range over all snapshots")
+    render.add_argument("--forces", default="above_mean", choices=("all", "above_mean"),
+                        help="contacts the force view draws (default above_mean: the strong chains)")
+    render.add_argument("--animate", action="store_true", help="also assemble an animation per view "
+                                                               "(MP4 with imageio-ffmpeg, GIF otherwise)")
     render.add_argument("--fps", type=float, default=5.0)
     render.add_argument("--resolution", default="1280x720", help="WIDTHxHEIGHT")
     _add_report_parsers(sub)
@@ -104,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     """The ``tdem`` command; returns its exit code and never lets a traceback reach the screen."""
     interrupts = Interrupts().install()
     context: dict = {"lock": None, "dir": None}
+    shown = warnings.showwarning
+    warnings.showwarning = _one_line_warning
     try:
         try:
             args = _parser().parse_args(argv)
@@ -144,6 +165,13 @@ def main(argv: list[str] | None = None) -> int:
         if lock is not None:
             lock.release()
         interrupts.restore()
+        warnings.showwarning = shown
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning on the command line: ``tdem: warning: TEXT``, one line, no Python source."""
+    text = " ".join(str(message).split())
+    print(f"tdem: warning: {text}", file=file or sys.stderr)
 
 
 def _internal_error(err: BaseException, context: dict) -> int:
@@ -235,22 +263,55 @@ def entry() -> None:
     sys.exit(code)
 
 
-def _positive(name: str, value, *, allow_zero: bool = False, upper: int | None = None) -> None:
-    if value is None:
-        return
-    if value < 0 or (value == 0 and not allow_zero) or (upper is not None and value > upper):
-        bound = f"between {0 if allow_zero else 1} and {upper}" if upper else ("0 or more" if allow_zero
-                                                                            else "a positive integer")
-        raise BadInput(f"{name}: must be {bound}, got {value}")
+# Each viz flag of `tdem run` is a shorthand for `--set viz.<key>=...` (issue 10): checked by the config.
+VIZ_FLAGS = {"rerun_port": "--rerun-port", "serve_linger": "--serve-linger", "log_every": "--log-every",
+             "frame_every": "--frame-every", "color_by": "--color-by", "color_range": "--color-range",
+             "forces": "--forces", "rerun": "--rerun", "rerun_url": "--rerun"}
+
+
+def parse_range(flag: str, text: str) -> list[float]:
+    """``LO,HI`` -> [lo, hi] (BadInput naming the flag otherwise)."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise BadInput(f"{flag}: expected LO,HI (two numbers), got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+        raise BadInput(f"{flag}: must be LO,HI with 0 <= LO < HI, got {text!r}")
+    return [lo, hi]
+
+
+def viz_overrides(args: argparse.Namespace) -> tuple[str, ...]:
+    """The viz flags given, as ``viz.<key>=<TOML value>`` overrides (applied after --set, so they win)."""
+    from .config import _toml_value
+
+    values: dict = {}
+    if args.rerun:
+        if (args.rerun[0] not in ("save", "serve", "connect")
+                or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
+            raise BadInput("--rerun: expected 'save', 'serve' or 'connect URL'")
+        values["rerun"] = args.rerun[0]
+        if len(args.rerun) == 2:
+            values["rerun_url"] = args.rerun[1]
+    for key in ("rerun_port", "serve_linger", "log_every", "frame_every", "color_by", "forces"):
+        value = getattr(args, key, None)
+        if value is not None:
+            values[key] = value
+    if getattr(args, "color_range", None) is not None:
+        values["color_range"] = parse_range("--color-range", args.color_range)
+    return tuple(f"viz.{key}={_toml_value(value)}" for key, value in values.items())
+
+
+def _name_flags(err: ConfigError) -> ConfigError:
+    """A problem with a key that a flag set names the flag too: ``--rerun-port (viz.rerun_port): ...``."""
+    problems = []
+    for text in err.problems:
+        key, _, rest = text.partition(":")
+        name = key[4:].split("[", 1)[0] if key.startswith("viz.") else None
+        problems.append(f"{VIZ_FLAGS[name]} ({key}):{rest}" if name in VIZ_FLAGS else text)
+    return ConfigError(problems)
 
 
 def _check_run_flags(args: argparse.Namespace) -> None:
-    if args.rerun and (args.rerun[0] not in ("save", "serve", "connect")
-                       or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
-        raise BadInput("--rerun: expected 'save', 'serve' or 'connect URL'")
-    _positive("--rerun-port", args.rerun_port, upper=65535)
-    _positive("--log-every", args.log_every)
-    _positive("--frame-every", args.frame_every, allow_zero=True)
     if args.resume and (args.config or args.set or args.from_dir or args.overwrite):
         raise BadInput("--resume RUN_DIR continues that run with its own config: give no CONFIG, --set, "
                        "--from or --overwrite with it")
@@ -273,21 +334,27 @@ def _run(args: argparse.Namespace, interrupts: Interrupts, context: dict) -> int
     from .runner import Options, execute
 
     _check_run_flags(args)
-    config = None if args.resume else _load_config(args)
+    overrides = viz_overrides(args)
+    try:
+        config = None if args.resume else _load_config(args, overrides)
+        if args.resume and overrides:  # checked now, applied to the run's own config once it is read
+            load_text(default_config_text(), overrides)
+    except ConfigError as err:
+        raise _name_flags(err) from None
     out = Path(args.resume or args.out)
     options = Options(out=out, overwrite=args.overwrite, force=args.force, resume=bool(args.resume),
                       from_dir=Path(args.from_dir) if args.from_dir else None, from_stage=args.stage,
-                      viz_args=args)
+                      viz_overrides=overrides)
     outcome = execute(config, options, interrupts, context)
     _hung_sinks = _hung_sinks or outcome.hung_sinks
     return outcome.code
 
 
-def _load_config(args: argparse.Namespace):
-    """The config of ``args.config`` (or the embedded default) with ``args.set`` applied."""
+def _load_config(args: argparse.Namespace, extra: tuple[str, ...] = ()):
+    """The config of ``args.config`` (or the embedded default) with ``args.set`` (then ``extra``) applied."""
     if args.config is None:
-        return load_text(default_config_text(), tuple(args.set))
-    return load(args.config, tuple(args.set))
+        return load_text(default_config_text(), tuple(args.set) + extra)
+    return load(args.config, tuple(args.set) + extra)
 
 
 def _show_config(args: argparse.Namespace) -> int:
@@ -332,6 +399,8 @@ def _render(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.fps) and args.fps > 0):
         raise BadInput(f"render --fps: must be a positive number, got {args.fps}")
+    if args.color_range:
+        parse_range("render --color-range", args.color_range)
     try:
         width, height = (int(v) for v in args.resolution.lower().split("x"))
     except ValueError:
@@ -346,8 +415,11 @@ def _render(args: argparse.Namespace) -> int:
     from . import runtime
     from .viz.frames import VIEWS, render_run
 
+    views = VIEWS if not args.view or "all" in args.view else tuple(dict.fromkeys(args.view))
+    color_range = tuple(parse_range("render --color-range", args.color_range)) if args.color_range else None
     runtime.init("cpu")
-    output = render_run(args.run_dir, views=VIEWS, resolution=(width, height), animate=args.animate, fps=args.fps)
+    output = render_run(args.run_dir, views=views, resolution=(width, height), animate=args.animate, fps=args.fps,
+                        color_by=args.color_by, color_range=color_range, forces=args.forces)
     for view, paths in output.frames.items():
         print(f"tdem: {len(paths)} {view} frames in {Path(args.run_dir) / 'frames'}")
     for view, path in output.animations.items():

@@ -238,17 +238,27 @@ class ServoConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class VizConfig:
-    """Live and headless visualisation; the matching command-line flags override these."""
+    """Live and headless visualisation; each `tdem run` viz flag is a shorthand for `--set viz.<key>=...`."""
 
     rerun: str = _f("none", choices=("none", "save", "serve", "connect"),
                     doc="save: DIR/tdem.rrd; serve: gRPC on 127.0.0.1 (+ file); connect: to rerun_url (+ file)")
     rerun_url: str = _f("", doc="viewer URL for rerun = connect, e.g. rerun+http://127.0.0.1:9876/proxy")
-    rerun_port: int = _f(9876, min=1, max=65535, doc="port for rerun = serve")
-    log_every: int = _f(5000, gt=0, doc="steps between rerun logs")
+    rerun_port: int = _f(9877, min=1, max=65535, doc="port for rerun = serve (not 9876, the viewer's own default)")
+    serve_linger: float = _f(600.0, min=0.0, doc="rerun = serve: seconds the server stays up after the run "
+                                                 "(Ctrl-C ends it sooner); 0 = stop with the run [s]")
+    log_every: int = _f(1000, gt=0, doc="steps between rerun logs of the 3-D scene and roses (the series are "
+                                        "logged at every record)")
     forces: str = _f("all", choices=("all", "above_mean", "none"), doc="contact forces rerun logs")
     frame_every: int = _f(0, min=0, doc="steps between PNG frames in DIR/frames; 0 = none")
+    frame_views: tuple[str, ...] = _f(("cutaway", "forces", "slice"), choices=("cutaway", "forces", "slice"),
+                                      doc="views rendered as PNG frames")
+    frame_forces: str = _f("above_mean", choices=("all", "above_mean"),
+                           doc="contacts the force-network frame draws (above_mean: the strong chains)")
     resolution: tuple[int, int] = _f((1280, 720), doc="PNG frame width, height [px]")
-    color_by: str = _f("displacement", choices=("displacement", "velocity", "stage"))
+    color_by: str = _f("displacement", choices=("displacement", "velocity", "stage"),
+                       doc="particle colour in rerun and frames (frames use displacement for stage)")
+    color_range: tuple[float, float] = _f((0.0, 0.0), doc="colour-bar range of frames [m or m/s]; [0, 0] = "
+                                                          "from the run (bottom-cap travel or speed in shear)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -422,6 +432,10 @@ def _check_whole(config: Config, problems: list[str]) -> None:
         problems.append("stages: at least one [[stages]] entry is required")
     if config.viz.rerun == "connect" and not config.viz.rerun_url:
         problems.append("viz.rerun_url: required when viz.rerun = 'connect'")
+    lo, hi = config.viz.color_range
+    if (lo, hi) != (0.0, 0.0) and not (0.0 <= lo < hi):
+        problems.append(f"viz.color_range: must be [0, 0] (automatic) or [lo, hi] with 0 <= lo < hi, "
+                        f"got {list(config.viz.color_range)}")
     if min(config.viz.resolution) < 16:
         problems.append(f"viz.resolution: must be at least 16 x 16 px, got {list(config.viz.resolution)}")
     specimen_kinds = {"generate", "settle", "consolidate", "shear"}

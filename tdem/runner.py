@@ -53,7 +53,7 @@ class Options:
     resume: bool = False
     from_dir: Path | None = None
     from_stage: str | None = None
-    viz_args: object = None  # the argparse namespace (rerun/frames flags)
+    viz_overrides: tuple[str, ...] = ()  # the viz flags as viz.* overrides (applied on --resume too)
 
 
 # ----------------------------------------------------------------------------
@@ -333,43 +333,87 @@ def _diff(path: str, x, y) -> list[str]:
 # The run
 
 
-def _viz_sinks(config, args, out: Path, spec, recorder, *, rrd_name: str) -> list:
-    """rerun and PNG-frame sinks, each guarded; command-line flags override the config's [viz]."""
+def frame_color_range(config: Config, spec, color_by: str) -> tuple[float, float]:
+    """The colour-bar range of live frames [m or m/s], fixed for the whole run so frames compare.
+
+    viz.color_range when given; otherwise the bottom cap's travel (largest target
+    strain or path amplitude x mould height) for displacement, its speed (largest
+    strain rate x mould height) for velocity: the scale of the shear that every
+    frame of an animation shares.
+    """
+    lo, hi = config.viz.color_range
+    if hi > lo:
+        return float(lo), float(hi)
+    shears = [s for s in config.stages if s.kind == "shear"]
+    height = spec.mould_height if spec is not None else 1.0
+    if color_by == "velocity":
+        rate = max((s.strain_rate for s in shears), default=1.0)
+        return 0.0, rate * height
+    strain = max((s.target_strain if s.path == "monotonic" else 2.0 * s.amplitude for s in shears), default=0.1)
+    return 0.0, strain * height
+
+
+def _viz_sinks(config, out: Path, spec, recorder, *, rrd_name: str) -> list:
+    """rerun and PNG-frame sinks from ``config.viz`` (the flags are viz.* overrides), each guarded."""
     from .sinks import GuardedSink, VizSink
 
     viz = config.viz
     sinks = []
-    mode = args.rerun[0] if args and args.rerun else viz.rerun
-    url = args.rerun[1] if args and args.rerun and len(args.rerun) > 1 else (viz.rerun_url or None)
-    color_by = (args and args.color_by) or viz.color_by
-    if mode != "none":
+    if viz.rerun != "none":
         try:
             from .viz.rerun_log import RerunLogger
 
-            port = (args and args.rerun_port) or viz.rerun_port
-            logger = RerunLogger(out, mode=mode, url=url, port=port, color_by=color_by,
-                                 forces=(args and args.forces) or viz.forces, specimen_radius=spec.radius,
-                                 specimen_height=spec.mould_height, filename=rrd_name)
+            logger = RerunLogger(out, mode=viz.rerun, url=viz.rerun_url or None, port=viz.rerun_port,
+                                 color_by=viz.color_by, forces=viz.forces, specimen_radius=spec.radius,
+                                 specimen_height=spec.mould_height, filename=rrd_name,
+                                 serve_linger_s=viz.serve_linger)
         except Exception as err:  # noqa: BLE001 - a viewer problem never stops the run
             print(f"tdem: warning: rerun logging could not start ({type(err).__name__}: {err}); "
                   "running without it", file=sys.stderr)
         else:
-            print(f"tdem: rerun {logger.mode} -> {logger.path}" + (f", viewer URL {logger.url}" if logger.url else ""),
-                  file=sys.stderr)
-            sink = GuardedSink(VizSink(logger, recorder, (args and args.log_every) or viz.log_every), "rerun")
+            print(f"tdem: rerun {logger.mode} -> {logger.path}", file=sys.stderr)
+            sink = GuardedSink(VizSink(logger, recorder, viz.log_every, every_record=True), "rerun")
             sink.checkpoint_key = "rerun"
             sinks.append(sink)
-    frame_every = args.frame_every if args and args.frame_every is not None else viz.frame_every
-    if frame_every:
+    if viz.frame_every:
         from .viz.frames import FrameWriter
 
         # Frames colour by a per-particle field; "stage" colouring is rerun's only.
-        frame_color = color_by if color_by in ("displacement", "velocity") else "displacement"
-        frames = FrameWriter(out, every=1, resolution=tuple(viz.resolution), color_by=frame_color)
-        sink = GuardedSink(VizSink(frames, recorder, frame_every), "PNG frames")
+        frame_color = viz.color_by if viz.color_by in ("displacement", "velocity") else "displacement"
+        frames = FrameWriter(out, every=1, resolution=tuple(viz.resolution), color_by=frame_color,
+                             views=viz.frame_views, color_range=frame_color_range(config, spec, frame_color),
+                             forces=viz.frame_forces)
+        sink = GuardedSink(VizSink(frames, recorder, viz.frame_every), "PNG frames")
         sink.checkpoint_key = "frames"
         sinks.append(sink)
     return sinks
+
+
+def _linger_seconds(sink) -> float:
+    """How long a sink asks to stay open after the run (a rerun ``serve`` logger: viz.serve_linger)."""
+    if getattr(sink, "dropped", False):
+        return 0.0
+    target = getattr(getattr(sink, "inner", None), "target", None)
+    return float(getattr(target, "linger_s", 0.0) or 0.0)
+
+
+def linger(sink, interrupts: Interrupts) -> None:
+    """Keep a ``serve`` recording up after the run so a late viewer still gets all of it.
+
+    The run is complete and its files closed; Ctrl-C (or any stop signal) ends the wait early.
+    """
+    target = sink.inner.target
+    seconds = _linger_seconds(sink)
+    try:
+        target.flush()
+    except Exception:  # noqa: BLE001 - the viewer's problem, not the run's
+        pass
+    print(f"tdem: still serving the recording at {target.url} for {seconds:g} s (viz.serve_linger); "
+          f"watch it with: rerun {target.url} ; Ctrl-C stops serving", file=sys.stderr)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end and interrupts.pending is None:
+        time.sleep(0.2)
+    interrupts.pending = None
 
 
 @dataclass
@@ -394,7 +438,7 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
         if path is None:
             raise OutputError(f"{out}: no checkpoint to resume from (in {out / rundir.CHECKPOINT_DIR})")
         arrays, meta, text = read_checkpoint(path)
-        config = load_text(text)
+        config = load_text(text, options.viz_overrides)
         source = (arrays, meta)
         if meta["stage_index"] >= len(config.stages):
             print(f"tdem: {out}: the run is complete (checkpoint {path.name}); nothing to resume")
@@ -436,19 +480,20 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
     except OSError as err:
         raise OutputError(f"{out / rundir.RESULTS_NAME}: cannot open it for writing ({err}); "
                           "is another program holding it open?") from None
-    sinks: list = [sink_types.ProgressSink()]
+    recorder = sink_types.Recorder() if spec is not None else None
+    sinks: list = [sink_types.ProgressSink(recorder=recorder)]
     run = None
     outcome = Outcome(0)
+    finished = False  # the stages ran to an outcome (no internal error on the way)
     try:
         if spec is not None:
-            recorder = sink_types.Recorder()
             series = sink_types.SeriesSink(writer, recorder, config.output.snapshot_every,
                                            snapshot_at_strain=config.output.snapshot_at_strain)
             series.checkpoint_key = "series"
             sinks.append(series)
             step = int(source[1]["step"]) if source else 0
             rrd = "tdem.rrd" if not options.resume else f"tdem.{step}.rrd"
-            sinks += _viz_sinks(config, options.viz_args, out, spec, recorder, rrd_name=rrd)
+            sinks += _viz_sinks(config, out, spec, recorder, rrd_name=rrd)
         elif config.output.trajectory:
             sinks.append(sink_types.TrajectorySink(writer))
         run = stages.Run(sim=sim, sinks=sinks, stage_names=names, config=config, specimen=spec)
@@ -476,8 +521,12 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
                   f"in {out / rundir.RESULTS_NAME}, checkpoint {checkpointer.last_path}", file=sys.stderr)
             print(f"tdem: resume with: tdem run --resume {shlex.quote(str(out))}", file=sys.stderr)
             outcome = Outcome(stop.code)
+        finished = True
     finally:
+        lingering = [sink for sink in sinks if finished and outcome.code == 0 and _linger_seconds(sink) > 0]
         for sink in sinks:
+            if sink in lingering:
+                continue
             try:
                 sink.close()
             except Exception as err:  # noqa: BLE001 - closing one sink must not skip the results file
@@ -488,6 +537,10 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
         lock.release()
     if outcome.code == 0:
         print(f"tdem: done, {sim.state.step} steps; results in {out / rundir.RESULTS_NAME}")
+    for sink in lingering:
+        linger(sink, interrupts)
+        sink.close()
+        outcome.hung_sinks |= bool(getattr(sink, "hung", False))
     return outcome
 
 

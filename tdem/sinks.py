@@ -6,6 +6,7 @@ Sinks see plain numpy (tdem.observe); none reaches into solver fields.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import threading
 import time
@@ -161,39 +162,168 @@ class TrajectorySink:
         pass
 
 
-class ProgressSink:
-    """One status line per record on stderr: stage, step, stage-specific progress, speed."""
+def format_duration(seconds: float | None) -> str:
+    """``1:02:03`` / ``2:03`` for a duration [s]; ``--:--`` when unknown."""
+    if seconds is None or not math.isfinite(seconds) or seconds < 0:
+        return "--:--"
+    total = int(round(seconds))
+    hours, rest = divmod(total, 3600)
+    minutes, secs = divmod(rest, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
 
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.tty = stream.isatty()
-        self._t0 = time.perf_counter()
-        self._step0 = 0
+
+def eta_seconds(elapsed_s: float, fraction_start: float, fraction_now: float) -> float | None:
+    """Seconds left at the mean rate since the stage began: (1 - f) elapsed / (f - f0); None before any progress."""
+    gained = fraction_now - fraction_start
+    if elapsed_s <= 0 or gained <= 0:
+        return None
+    return max(0.0, (1.0 - fraction_now) * elapsed_s / gained)
+
+
+class ProgressSink:
+    """One progress bar per stage on stderr (tqdm on a terminal, plain lines otherwise), then a summary.
+
+    The bar is driven by the stage's own target (``Stage.fraction``: expansion
+    increments, unbalanced ratio, stress, shear strain or path fraction), with
+    the ETA at the stage's mean rate so far, steps/s since the last record and
+    the stage's key numbers; in shear, gamma, tau/sigma_v, sigma_v and
+    eps_v are the values of the /series row of that record (``recorder``), so
+    the strain shown is the strain stored (the magnitude on bidirectional paths).
+
+    clock: seconds, monotonic (a synthetic one in tests); tty: force the bar
+    (True) or plain lines (False); default: ``stream.isatty()``.
+    """
+
+    BAR_TOTAL = 1000  # the bar counts thousandths of the stage's fraction
+
+    def __init__(self, stream=None, *, recorder: Recorder | None = None, clock=time.perf_counter,
+                 tty: bool | None = None):
+        self.stream = stream if stream is not None else sys.stderr
+        self.recorder = recorder
+        self.clock = clock
+        self.tty = bool(self.stream.isatty()) if tty is None else tty
+        self._stage = None  # index of the stage the bar belongs to
+        self._bar = None
+        self._t_stage = self._f_stage = 0.0
+        self._t_last, self._step_last = 0.0, 0
+        self._run = None
+        self._done: list[int] = []
+        self._peak: tuple[float, float] | None = None  # (stress ratio, shear strain) in shear
+        self._contraction: tuple[float, float] | None = None  # (largest eps_v, shear strain there)
+        self._last_ev: float | None = None
+        self.lines: list[str] = []  # the plain lines written (for a caller or a test)
+
+    def _write(self, text: str) -> None:
+        self.stream.write(text)
+        self.stream.flush()
+
+    def _start_stage(self, run, stage_index: int, now: float, fraction: float) -> None:
+        self._close_bar()
+        self._stage = stage_index
+        self._t_stage, self._f_stage = now, fraction
+        self._t_last, self._step_last = now, run.sim.state.step
+        if self.tty:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.BAR_TOTAL, file=self.stream, desc=self._label(run, stage_index),
+                             bar_format="{desc} {percentage:3.0f}%|{bar:20}| {postfix}", dynamic_ncols=True,
+                             leave=True, mininterval=0.0)
+
+    def _label(self, run, stage_index: int) -> str:
+        return f"[{stage_index + 1}/{len(run.stages)} {run.stages[stage_index].name}]"
+
+    def _close_bar(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def _shear_numbers(self, run, stage_index: int) -> str:
+        m = self.recorder.measurement if self.recorder is not None else None
+        if m is None or run.stages[stage_index].config.kind != "shear":
+            return ""
+        v = m.values
+        gamma, ratio, sigma, ev = (v.get(k, math.nan) for k in
+                                   ("shear_strain", "stress_ratio", "vertical_stress", "volumetric_strain"))
+        if math.isfinite(ratio) and (self._peak is None or ratio > self._peak[0]):
+            self._peak = (ratio, gamma)
+        if math.isfinite(ev):
+            if self._contraction is None or ev > self._contraction[0]:
+                self._contraction = (ev, gamma)
+            self._last_ev = ev
+        return (f"gamma {100 * gamma:.2f} %  tau/sigma_v {ratio:.3f}  sigma_v {sigma / 1e3:.1f} kPa  "
+                f"eps_v {100 * ev:+.2f} %")
 
     def record(self, run, stage_index: int) -> None:
+        self._run = run
         stage = run.stages[stage_index]
-        now = time.perf_counter()
+        now = self.clock()
+        fraction = stage.fraction(run) if hasattr(stage, "fraction") else None
+        known = fraction is not None and math.isfinite(fraction)
+        fraction = min(1.0, max(0.0, fraction)) if known else 0.0
+        if self._stage != stage_index:
+            self._start_stage(run, stage_index, now, fraction)
+        if self.recorder is not None:
+            self.recorder.update(run)
         step = run.sim.state.step
-        rate = (step - self._step0) / (now - self._t0) if now > self._t0 else 0.0
-        self._t0, self._step0 = now, step
-        taken = stage.taken(run)
-        line = (f"[{stage_index + 1}/{len(run.stages)} {stage.name}] step {taken}/{stage.budget} "
-                f"{stage.progress(run)}  ({rate:.0f} steps/s)")
-        self.stream.write(("\r" + line.ljust(110)) if self.tty else line + "\n")
-        self.stream.flush()
+        rate = (step - self._step_last) / (now - self._t_last) if now > self._t_last else None
+        self._t_last, self._step_last = now, step
+        eta = eta_seconds(now - self._t_stage, self._f_stage, fraction) if known else None
+        numbers = self._shear_numbers(run, stage_index) or stage.progress(run)
+        speed = f"{rate:.0f} steps/s" if rate is not None else "- steps/s"
+        head = f"{100 * fraction:5.1f} %" if known else "    ? %"
+        tail = (f"ETA {format_duration(eta)}  elapsed {format_duration(now - self._t_stage)}  {speed}  "
+                f"step {step}  {numbers}")
+        if self._bar is not None:
+            self._bar.n = round(fraction * self.BAR_TOTAL)
+            self._bar.set_postfix_str(tail, refresh=False)
+            self._bar.refresh()
+        else:
+            line = f"{self._label(run, stage_index)} {head}  {tail}"
+            self.lines.append(line)
+            self._write(line + "\n")
 
     def stage_end(self, run, stage_index: int) -> None:
+        self._run = run
+        if self._bar is not None:
+            self._bar.n = self.BAR_TOTAL
+            self._bar.refresh()
+            self._close_bar()
+        self._stage = None
+        self._done.append(stage_index)
         steps, seconds = run.stage_steps[stage_index], run.stage_seconds[stage_index]
-        self.stream.write(("\n" if self.tty else "") + f"[{stage_index + 1}/{len(run.stages)} "
-                          f"{run.stages[stage_index].name}] done: {steps} steps in {seconds:.1f} s "
-                          f"({steps / max(seconds, 1e-9):.0f} steps/s)\n")
-        self.stream.flush()
+        self._write(f"{self._label(run, stage_index)} done: {steps} steps in {format_duration(seconds)} "
+                    f"({steps / max(seconds, 1e-9):.0f} steps/s)\n")
+
+    def summary(self) -> list[str]:
+        """The closing lines: wall time per stage, peak tau/sigma_v, strain at dilation onset."""
+        run = self._run
+        if run is None or not run.stage_seconds:
+            return []
+        lines = ["summary:"]
+        for i, seconds in enumerate(run.stage_seconds):
+            lines.append(f"  {run.stages[i].name:<12} {format_duration(seconds):>8}  {run.stage_steps[i]} steps")
+        lines.append(f"  {'total':<12} {format_duration(sum(run.stage_seconds)):>8}  {sum(run.stage_steps)} steps")
+        if self._peak is not None:
+            lines.append(f"  peak tau/sigma_v {self._peak[0]:.3f} at gamma {100 * self._peak[1]:.2f} %")
+        if self._contraction is not None:
+            ev, gamma = self._contraction
+            if self._last_ev is not None and self._last_ev < ev:
+                lines.append(f"  dilation onset (largest contraction, eps_v {100 * ev:.2f} %) "
+                             f"at gamma {100 * gamma:.2f} %")
+            else:
+                lines.append(f"  still contracting at the end (eps_v {100 * ev:.2f} %): no dilation onset")
+        return lines
 
     def close(self) -> None:
-        pass
+        self._close_bar()
+        lines = self.summary()
+        if lines:
+            self._write("\n".join(lines) + "\n")
+        self._run = None
 
 
-SERIES_SCALARS = ("stress_ratio", "vertical_stress", "volumetric_strain", "shear_strain", "psi_deg", "xi_deg")
+SERIES_SCALARS = ("stress_ratio", "vertical_stress", "shear_stress", "volumetric_strain", "shear_strain", "psi_deg",
+                  "xi_deg", "porosity", "coordination_number", "sigma_1", "sigma_3")
 
 
 def frame_from_record(run, recorder: Recorder):
@@ -223,22 +353,40 @@ def frame_from_record(run, recorder: Recorder):
 
 
 class VizSink:
-    """Feeds a rerun logger (``log``) or a PNG FrameWriter (``write``) every `every` steps."""
+    """Feeds a rerun logger (``log``) or a PNG FrameWriter (``write``) every `every` steps.
 
-    def __init__(self, target, recorder: Recorder, every: int):
+    every_record: a logger with ``log_series`` also gets the series of every
+    record (a few scalars, cheap), the heavy 3-D frame only every `every` steps.
+    """
+
+    def __init__(self, target, recorder: Recorder, every: int, *, every_record: bool = False):
         self.target = target
         self.recorder = recorder
         self.every = every
+        self.every_record = every_record and hasattr(target, "log_series")
         self._last = None
 
     def record(self, run, stage_index: int) -> None:
         step = run.sim.state.step
-        if self._last is not None and step - self._last < self.every:
+        due = self._last is None or step - self._last >= self.every
+        if not (due or self.every_record):
+            return
+        self.recorder.update(run)
+        if self.every_record and not due:
+            values = self.recorder.measurement.values if self.recorder.measurement else {}
+            self.target.log_series(step, run.sim.time, run.stage_names[stage_index], values)
             return
         self._last = step
-        self.recorder.update(run)
         frame = frame_from_record(run, self.recorder)
-        (self.target.log if hasattr(self.target, "log") else self.target.write)(frame)
+        if hasattr(self.target, "log"):
+            if self.every_record:
+                values = self.recorder.measurement.values if self.recorder.measurement else {}
+                self.target.log(frame, series=False)
+                self.target.log_series(step, run.sim.time, run.stage_names[stage_index], values)
+            else:
+                self.target.log(frame)
+        else:
+            self.target.write(frame)
 
     def save(self) -> dict[str, np.ndarray]:
         return {"last": np.array([-1 if self._last is None else self._last], np.int64)}

@@ -153,6 +153,10 @@ class Stage:
     def progress(self, run: "Run") -> str:
         return ""
 
+    def fraction(self, run: "Run") -> float | None:
+        """How far the stage is towards its own stop target, in [0, 1] (progress bars); None if unknown."""
+        return None
+
 
 class CycleStage(Stage):
     """Plain time stepping for a fixed number of steps."""
@@ -165,6 +169,9 @@ class CycleStage(Stage):
 
     def done(self, run: Run) -> bool:
         return self.taken(run) >= self.config.steps
+
+    def fraction(self, run: Run) -> float | None:
+        return min(1.0, self.taken(run) / max(self.config.steps, 1))
 
 
 def check_state(sim: Simulation) -> str | None:
@@ -396,6 +403,11 @@ class GenerateStage(Stage):
         return (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
                 f"top cap {self.servo.stress / 1e3:.1f} kPa (servo target {self.config.stress / 1e3:.1f} kPa)")
 
+    def fraction(self, run: Run) -> float | None:
+        # The expansion increments, each a fixed number of cycles; the relaxation after them is open-ended.
+        done = self.done_increments + min(1.0, (run.sim.state.step - self.last_increment) / self.config.cycles)
+        return min(1.0, done / (self.config.increments + 1))
+
 
 class SettleStage(Stage):
     """Gravity on; done when the mean unbalanced-force ratio is below `ratio`."""
@@ -416,6 +428,8 @@ class SettleStage(Stage):
         if self.taken(run) % self.config.check_every == 0:
             self.ratio = run.sim.unbalanced_force_ratio()
             self.improved(run, "unbalanced_ratio", self.ratio)
+            if not math.isfinite(getattr(self, "first_ratio", math.inf)):
+                self.first_ratio = self.ratio
 
     def done(self, run: Run) -> bool:
         return self.ratio < self.config.ratio
@@ -425,6 +439,9 @@ class SettleStage(Stage):
 
     def progress(self, run: Run) -> str:
         return f"unbalanced ratio {self.ratio:.3g}"
+
+    def fraction(self, run: Run) -> float | None:
+        return _log_fraction(getattr(self, "first_ratio", math.inf), self.ratio, self.config.ratio)
 
 
 class ConsolidateStage(Stage):
@@ -475,6 +492,24 @@ class ConsolidateStage(Stage):
     def progress(self, run: Run) -> str:
         return (f"vertical stress {self.servo.stress / 1e3:.1f} kPa (target {self.config.stress / 1e3:g} kPa), "
                 f"unbalanced ratio {self.ratio:.3g}")
+
+    def fraction(self, run: Run) -> float | None:
+        # Half for reaching the stress (its error shrinking from the first one seen), half for
+        # the hold and the unbalanced ratio falling to its target.
+        c = self.config
+        error = abs(self.servo.stress - c.stress) / c.stress
+        first = getattr(self, "first_error", None)
+        if first is None or not math.isfinite(first):
+            self.first_error = first = max(error, c.tolerance)
+        reach = 1.0 if self.in_tolerance_since is not None else \
+            min(1.0, max(0.0, (first - error) / max(first - c.tolerance, 1e-12)))
+        if self.in_tolerance_since is None:
+            return 0.5 * min(reach, 0.99)
+        held = min(1.0, (run.sim.state.step - self.in_tolerance_since) / max(c.hold_steps, 1))
+        steady = _log_fraction(getattr(self, "first_ratio", math.inf), self.ratio, c.ratio)
+        if math.isfinite(self.ratio) and not math.isfinite(getattr(self, "first_ratio", math.inf)):
+            self.first_ratio = self.ratio
+        return 0.5 + 0.25 * held + 0.25 * (steady or 0.0)
 
 
 def shear_path(kind: str, amplitude: float):
@@ -560,10 +595,24 @@ class ShearStage(Stage):
             return f"stops at a shear strain of {100 * self.config.target_strain:g} %"
         return f"stops after {self.config.cycles:g} cycles of the {self.config.path} path"
 
+    def fraction(self, run: Run) -> float | None:
+        if self.config.path == "monotonic":
+            return min(1.0, max(0.0, self.strain / self.config.target_strain))
+        return min(1.0, self._phase(run) / (2 * math.pi * self.config.cycles))
+
     def progress(self, run: Run) -> str:
         target = f" (target {self.target / 1e3:g} kPa)" if self.config.mode == "drained" else ""
         return (f"shear strain {100 * self.strain:.2f} %, vertical stress {self.servo.stress / 1e3:.1f} kPa"
                 + target)
+
+
+def _log_fraction(first: float, now: float, target: float) -> float | None:
+    """Progress of a measure falling from `first` to `target`, on a log scale (ratios fall by decades)."""
+    if not (math.isfinite(now) and math.isfinite(first)) or first <= 0 or now <= 0:
+        return None if not math.isfinite(now) else (1.0 if now <= target else 0.0)
+    if first <= target or now <= target:
+        return 1.0
+    return min(1.0, max(0.0, math.log(first / now) / math.log(first / target)))
 
 
 STAGES = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,

@@ -151,10 +151,16 @@ class FrameWriter:
             |y| <= 2 mm slab seen side-on, orthographic, as in the paper's Fig. 11).
         camera: a `Camera` with this resolution, or None to frame the specimen.
         color_by: particle colouring of the cut-away view ("displacement", "velocity", "radius").
+        color_range: (lo, hi) of the cut-away's colour bar [SI], the same for every
+            frame; None: each frame's own range (frames then do not compare).
+        force_range: (lo, hi) [N] of the force colour bar; None: each frame's.
+        forces: "above_mean" (the strong chains) or "all" contacts in the force view.
     """
 
     def __init__(self, out_dir: str | Path, every: int = 1, resolution: tuple[int, int] = (1280, 720),
-                 views: Sequence[str] = VIEWS, *, camera=None, color_by: str = "displacement"):
+                 views: Sequence[str] = VIEWS, *, camera=None, color_by: str = "displacement",
+                 color_range: tuple[float, float] | None = None, force_range: tuple[float, float] | None = None,
+                 forces: str = "above_mean"):
         unknown = set(views) - set(VIEWS)
         if unknown:
             raise ValueError(f"unknown views {sorted(unknown)}; choose from {VIEWS}")
@@ -166,6 +172,11 @@ class FrameWriter:
         self.views = tuple(views)
         self.camera = camera
         self.color_by = color_by
+        self.color_range = None if color_range is None else (float(color_range[0]), float(color_range[1]))
+        self.force_range = None if force_range is None else (float(force_range[0]), float(force_range[1]))
+        if forces not in ("all", "above_mean"):
+            raise ValueError(f"forces must be 'all' or 'above_mean', got {forces!r}")
+        self.forces = forces
         self.paths: dict[str, list[Path]] = {view: [] for view in self.views}
         self._renderer = None
         self._side_camera = None
@@ -191,11 +202,14 @@ class FrameWriter:
         written = []
         for view in self.views:
             if view == "cutaway":
-                image = self._renderer.render_cutaway(frame, self.camera, color_by=self.color_by)
+                image = self._renderer.render_cutaway(frame, self.camera, color_by=self.color_by,
+                                                      value_range=self.color_range)
             elif view == "forces":
-                image = self._renderer.render_forces(frame, self.camera)
+                image = self._renderer.render_forces(frame, self.camera, force_range=self.force_range,
+                                                     strong_only=self.forces == "above_mean")
             else:
-                image = self._renderer.render_forces(frame, self._side_camera, slab_half_width=SLICE_HALF_WIDTH)
+                image = self._renderer.render_forces(frame, self._side_camera, slab_half_width=SLICE_HALF_WIDTH,
+                                                     force_range=self.force_range)
             path = save_png(frame_path(self.out_dir, view, frame.step), image)
             self.paths[view].append(path)
             written.append(path)
@@ -246,13 +260,34 @@ class RenderOutput:
     animations: dict[str, Path]
 
 
+def value_ranges(results_path: str | Path, color_by: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(particle range [SI], force range [N]) over every snapshot: 0 to the largest value of the run.
+
+    One range for all frames, so a colour means the same value throughout an animation.
+    """
+    from tdem.viz.render import particle_values
+
+    top, force = 0.0, 0.0
+    for frame in iter_snapshot_frames(results_path):
+        values = particle_values(frame, color_by)
+        top = max(top, float(values.max(initial=0.0)))
+        force = max(force, float(frame.contact_force.max(initial=0.0)))
+    low = 0.0
+    if color_by == "radius":  # radii do not start at 0: the run's smallest to its largest
+        low = min(float(particle_values(f, color_by).min(initial=top)) for f in iter_snapshot_frames(results_path))
+    return (low, top if top > low else low + 1e-12), (0.0, force if force > 0 else 1.0)
+
+
 def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution: tuple[int, int] = (1280, 720),
-               animate: bool = True, fps: float = 10.0, color_by: str = "displacement") -> RenderOutput:
+               animate: bool = True, fps: float = 10.0, color_by: str = "displacement",
+               color_range: tuple[float, float] | None = None, forces: str = "above_mean") -> RenderOutput:
     """Render every snapshot of `run_dir/results.h5` to `run_dir/frames/<view>_<step:09d>.png`.
 
-    One camera frames the tallest specimen over all snapshots, so the frames
-    line up. With `animate`, each view's frames are joined into
-    `run_dir/<view>.mp4` when imageio-ffmpeg is installed, else `run_dir/<view>.gif`.
+    One camera frames the tallest specimen over all snapshots, and one colour
+    range (`color_range`, default `value_ranges` over the run) and one force
+    range serve every frame, so the frames line up and compare. With
+    `animate`, each view's frames are joined into `run_dir/<view>.mp4` when
+    imageio-ffmpeg is installed, else `run_dir/<view>.gif`.
     """
     import h5py
 
@@ -268,8 +303,10 @@ def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution:
         radius = max(float(a["specimen_radius"]) for a in attrs)
         height = max(float(a["cap_top_z"]) - float(np.asarray(a["cap_bottom_position"])[2]) for a in attrs)
     camera = Camera.for_specimen(radius, height, resolution=resolution)
+    particle_range, force_range = value_ranges(results, color_by)
     # every=1: each stored snapshot is wanted, whatever the spacing of their steps.
-    writer = FrameWriter(run_dir, every=1, resolution=resolution, views=views, camera=camera, color_by=color_by)
+    writer = FrameWriter(run_dir, every=1, resolution=resolution, views=views, camera=camera, color_by=color_by,
+                         color_range=color_range or particle_range, force_range=force_range, forces=forces)
     for frame in iter_snapshot_frames(results):
         writer.write(frame)
     animations = {}

@@ -464,11 +464,20 @@ def _shade_kernel(zbuf: _i64_2, sphere_center: _f64_2, sphere_radius: _f64_1, sp
 # ----------------------------------------------------------------------------- renderer
 
 _COLOR_BY = {
-    # name: (value per particle, legend label)
-    "displacement": (lambda f: np.linalg.norm(f.displacement, axis=1), "|displacement| [m]"),
-    "velocity": (lambda f: np.linalg.norm(f.velocity, axis=1), "|velocity| [m/s]"),
-    "radius": (lambda f: f.radius, "radius [m]"),
+    # name: (value per particle [SI], colour-bar label, factor from SI to the bar's unit)
+    "displacement": (lambda f: np.linalg.norm(f.displacement, axis=1), "|displacement| [mm]", 1e3),
+    "velocity": (lambda f: np.linalg.norm(f.velocity, axis=1), "|velocity| [mm/s]", 1e3),
+    "radius": (lambda f: f.radius, "radius [mm]", 1e3),
 }
+SLICE_COLOR = (205, 205, 210)  # the slab's particles under its force chains
+CAP_PLATE_COLOR = (55, 65, 85)
+
+
+def particle_values(frame: Frame, color_by: str) -> np.ndarray:
+    """(N,) the per-particle quantity `color_by` colours by [SI: m or m/s]."""
+    if color_by not in _COLOR_BY:
+        raise ValueError(f"color_by must be one of {tuple(_COLOR_BY)}, got {color_by!r}")
+    return _COLOR_BY[color_by][0](frame)
 
 
 def _polyline_segments(polylines: np.ndarray) -> np.ndarray:
@@ -556,13 +565,17 @@ class Renderer:
 
     def _outline_segments(self, frame: Frame, keep: Callable[[np.ndarray], np.ndarray]
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Ring and cap outlines as segments, half-widths [px] and colours, filtered by `keep(midpoints)`."""
+        """Ring outlines and cap plates as segments, half-widths [px] and colours, filtered by `keep(midpoints)`.
+
+        A cap is drawn as a plate: its two faces (circles 4 % of the specimen
+        height apart, outside the specimen) joined by 48 edges around the rim.
+        """
         rings = _polyline_segments(ring_outlines(frame))
-        caps = _polyline_segments(cap_outlines(frame))
+        caps = _cap_plates(frame)
         seg = np.concatenate([rings, caps])
-        half_width = np.maximum(np.concatenate([np.full(len(rings), 0.9), np.full(len(caps), 1.3)])
+        half_width = np.maximum(np.concatenate([np.full(len(rings), 0.9), np.full(len(caps), 1.6)])
                                 * self.line_scale, 0.5)
-        colour = np.concatenate([np.tile(RING_COLOR, (len(rings), 1)), np.tile(CAP_COLOR, (len(caps), 1))])
+        colour = np.concatenate([np.tile(RING_COLOR, (len(rings), 1)), np.tile(CAP_PLATE_COLOR, (len(caps), 1))])
         mask = keep(seg.mean(axis=1))
         return seg[mask], half_width[mask], colour[mask].astype(np.uint8)
 
@@ -572,15 +585,15 @@ class Renderer:
         """Shaded particles with the quadrant facing the camera removed (see `cutaway_mask`).
 
         Particles are coloured by `color_by` ("displacement" or "velocity"
-        magnitude, or "radius") with the viridis map over `value_range`
-        (default: the range over all particles, so the scale does not depend
-        on the cut). Ring and cap outlines outside the removed quadrant are
-        drawn too. Returns (height, width, 3) uint8.
+        magnitude, or "radius") with the viridis map over `value_range` [SI]
+        (default: the range over all particles; give one range for every frame
+        of an animation so colours mean the same throughout). Rings and cap
+        plates outside the removed quadrant are drawn too; the legend adds the
+        title, the colour bar [mm or mm/s], a scale bar and the shear arrow.
+        Returns (height, width, 3) uint8.
         """
-        if color_by not in _COLOR_BY:
-            raise ValueError(f"color_by must be one of {tuple(_COLOR_BY)}, got {color_by!r}")
-        value_of, label = _COLOR_BY[color_by]
-        values = value_of(frame)
+        values = particle_values(frame, color_by)
+        _, label, unit = _COLOR_BY[color_by]
         lo, hi = value_range if value_range is not None else _data_range(values)
         keep = cutaway_mask(frame.position, camera, axis_xy=axis_xy)
         seg, half_width, seg_colour = self._outline_segments(
@@ -589,39 +602,100 @@ class Renderer:
                             sphere_color=colormap(values[keep], lo, hi), segments=seg,
                             segment_half_width_px=half_width, segment_color=seg_colour)
         if legend:
-            image = annotate(image, title=_title(frame), bar=(lo, hi, label, "viridis"))
+            image = annotate(image, title=frame_title(frame), bar=(lo * unit, hi * unit, label, "viridis"),
+                             **_guides(frame, camera))
         return image
 
     def render_forces(self, frame: Frame, camera: Camera, *, force_range: tuple[float, float] | None = None,
-                      legend: bool = True, slab_half_width: float | None = None) -> np.ndarray:
-        """The contact force network; particles are not drawn.
+                      legend: bool = True, slab_half_width: float | None = None, strong_only: bool = False,
+                      particles: bool | None = None) -> np.ndarray:
+        """The contact force network.
 
         Each ball-ball contact is a capsule between the two centres whose pixel
         half-width is 1.2 px x force / mean force (for 720 rows, clipped to
         [0.6, 7] px; scaled with the image height but never below 0.5 px) and
         whose colour follows the "force" map over `force_range` [N] (default 0
-        to the largest force). Rings and caps are drawn as thin grey outlines.
+        to the largest force). `strong_only` keeps the contacts above the mean
+        force (the strong chains). Rings and cap plates are drawn in grey.
         `slab_half_width` [m] keeps only contacts whose midpoint lies within
-        |y| <= it (the paper's Fig. 11 slice, y = -2 to 2 mm); the colour range
-        still spans every contact so slices of a run compare.
-        Returns (height, width, 3) uint8.
+        |y| <= it (the paper's Fig. 11 slice, y = -2 to 2 mm), and by default
+        (`particles`) draws the particles whose centres lie in the slab in pale
+        grey under the chains; the colour range still spans every contact so
+        slices of a run compare. Returns (height, width, 3) uint8.
         """
         force = frame.contact_force
         lo, hi = force_range if force_range is not None else (0.0, float(np.max(force, initial=0.0)))
         segments = frame.contact_segments
+        mean_all = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
+        keep = force > mean_all if strong_only else np.ones(force.shape, bool)
         if slab_half_width is not None:
-            keep = np.abs(segments[:, :, 1].mean(axis=1)) <= slab_half_width
-            segments, force = segments[keep], force[keep]
+            keep &= np.abs(segments[:, :, 1].mean(axis=1)) <= slab_half_width
+        segments, force = segments[keep], force[keep]
         mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
+        if strong_only:
+            mean = mean_all  # widths relative to the mean of all contacts, as without the filter
         # Never below half a pixel, so that weak contacts stay visible in small images.
         half_width = np.maximum(np.clip(1.2 * force / mean, 0.6, 7.0) * self.line_scale, 0.5)
         outline, outline_width, outline_colour = self._outline_segments(frame, lambda p: np.ones(len(p), bool))
-        image = self.render(camera, segments=np.concatenate([segments, outline]),
+        centres = radii = colours = None
+        if slab_half_width is not None and (particles is None or particles):
+            inside = np.abs(frame.position[:, 1]) <= slab_half_width
+            centres, radii = frame.position[inside], frame.radius[inside]
+            colours = np.tile(np.asarray(SLICE_COLOR, np.uint8), (len(radii), 1))
+            # Chains in front of their own balls: move them towards the eye by a specimen radius
+            # (an orthographic side view is unchanged by a shift along its view axis).
+            forward = camera.basis()[2]
+            segments = segments - (frame.specimen_radius + slab_half_width) * forward
+        image = self.render(camera, sphere_center=centres, sphere_radius=radii, sphere_color=colours,
+                            segments=np.concatenate([segments, outline]),
                             segment_half_width_px=np.concatenate([half_width, outline_width]),
                             segment_color=np.concatenate([colormap(force, lo, hi, name="force"), outline_colour]))
         if legend:
-            image = annotate(image, title=_title(frame), bar=(lo, hi, "normal force [N]", "force"))
+            what = "strong chains (above the mean force)" if strong_only else "all contacts"
+            if slab_half_width is not None:
+                what = f"slice |y| <= {slab_half_width * 1e3:g} mm, " + what
+            image = annotate(image, title=frame_title(frame), subtitle=f"{what}: {len(force)} contacts",
+                             bar=(lo, hi, "normal force [N]", "force"), **_guides(frame, camera))
         return image
+
+
+def _cap_plates(frame: Frame, n_segments: int = 48) -> np.ndarray:
+    """Cap plates as segments (S, 2, 3) [m]: two faces per cap, outside the specimen, and rim edges."""
+    thickness = 0.04 * max(frame.specimen_height, 1e-9)
+    outlines = cap_outlines(frame, n_segments)  # row 0 bottom, row 1 top
+    faces = [outlines[0], outlines[0] - [0.0, 0.0, thickness], outlines[1], outlines[1] + [0.0, 0.0, thickness]]
+    segments = [_polyline_segments(np.stack(faces))]
+    for inner, outer in ((faces[0], faces[1]), (faces[2], faces[3])):
+        segments.append(np.stack([inner[:-1], outer[:-1]], axis=1))
+    return np.concatenate(segments)
+
+
+def _nice_length(target: float) -> float:
+    """The 1, 2 or 5 x 10^k nearest below `target` (> 0)."""
+    power = 10.0 ** math.floor(math.log10(target))
+    for step in (5.0, 2.0, 1.0):
+        if step * power <= target:
+            return step * power
+    return power
+
+
+def _guides(frame: Frame, camera: Camera) -> dict:
+    """Scale bar and shear arrow for `annotate`, in pixels of `camera`'s image.
+
+    The scale bar (1, 2 or 5 x 10^k mm, about a quarter of the specimen
+    diameter) is measured at the specimen axis (exact for an orthographic
+    camera); the arrow runs along +x (the shear direction) under the bottom cap.
+    """
+    radius, height = frame.specimen_radius, max(frame.specimen_height, 1e-9)
+    bottom = np.asarray(frame.cap_bottom_position, float)
+    centre = np.array([0.0, 0.0, bottom[2] + 0.5 * height])
+    length = _nice_length(0.5 * radius)
+    right = camera.basis()[0]
+    a, b = camera.project(np.stack([centre, centre + length * right]))
+    scale_px = float(np.linalg.norm(b - a))
+    base = np.array([bottom[0], bottom[1], bottom[2] - 0.12 * height])
+    start, end = camera.project(np.stack([base - [0.45 * radius, 0.0, 0.0], base + [0.45 * radius, 0.0, 0.0]]))
+    return {"scale": (scale_px, f"{length * 1e3:g} mm"), "arrow": (tuple(start), tuple(end), "shear (+x)")}
 
 
 def _data_range(values: np.ndarray) -> tuple[float, float]:
@@ -630,47 +704,113 @@ def _data_range(values: np.ndarray) -> tuple[float, float]:
     return float(np.min(values)), float(np.max(values))
 
 
-def _title(frame: Frame) -> str:
-    return f"{frame.stage}   step {frame.step}   t = {frame.time:.4g} s"
+def frame_title(frame: Frame) -> str:
+    """Stage, then (from the frame's /series values) shear strain, tau/sigma_v and sigma_v, step and time."""
+    v = frame.scalars
+    parts = [frame.stage]
+    if "shear_strain" in v and frame.stage == "shear":
+        parts.append(f"gamma = {100 * v['shear_strain']:.2f} %")
+    if "stress_ratio" in v and math.isfinite(v["stress_ratio"]) and frame.stage == "shear":
+        parts.append(f"tau/sigma_v = {v['stress_ratio']:.3f}")
+    if "vertical_stress" in v:
+        parts.append(f"sigma_v = {v['vertical_stress'] / 1e3:.1f} kPa")
+    parts.append(f"step {frame.step}   t = {frame.time:.4g} s")
+    return "   ".join(parts)
+
+
+def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
+    """About `count` round tick values (1, 2, 2.5 or 5 x 10^k apart) inside [lo, hi]."""
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        return [lo]
+    raw = (hi - lo) / max(count - 1, 1)
+    power = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * power for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * power >= raw)
+    first = math.ceil(lo / step - 1e-9) * step
+    ticks = []
+    value = first
+    while value <= hi + 1e-9 * step:
+        ticks.append(round(value / step) * step)
+        value += step
+    return ticks
+
+
+def _tick_text(value: float, ticks: list[float]) -> str:
+    step = abs(ticks[1] - ticks[0]) if len(ticks) > 1 else abs(value) or 1.0
+    decimals = max(0, -math.floor(math.log10(step) + 1e-9)) if step > 0 else 0
+    scaled = step * 10 ** decimals
+    if abs(scaled - round(scaled)) > 1e-6 and decimals < 6:  # 2.5 x 10^k
+        decimals += 1
+    return f"{value:.{decimals}f}"
 
 
 # ----------------------------------------------------------------------------- legend, PNG
 
-def annotate(image: np.ndarray, *, title: str | None = None,
-             bar: tuple[float, float, str, str] | None = None) -> np.ndarray:
-    """Draw a title (top left) and a vertical colour bar (right) on a copy of `image`.
+def annotate(image: np.ndarray, *, title: str | None = None, subtitle: str | None = None,
+             bar: tuple[float, float, str, str] | None = None, scale: tuple[float, str] | None = None,
+             arrow: tuple[tuple[float, float], tuple[float, float], str] | None = None) -> np.ndarray:
+    """Title and subtitle (top left), a colour bar (right), a scale bar (bottom left), an arrow.
 
-    `bar` is (vmin, vmax, label, colormap name); the bar is labelled with its
-    min at the bottom, max at the top and `label` above. Returns (H, W, 3) uint8.
+    `bar` is (vmin, vmax, label, colormap name) in the bar's unit, labelled with
+    a few round ticks (`nice_ticks`) and `label` above; `scale` is (length
+    [px], text); `arrow` is (start, end, text) in pixel coordinates (column,
+    row). Returns a new (H, W, 3) uint8 image.
     """
     from PIL import Image, ImageDraw, ImageFont
 
     height, width = image.shape[:2]
-    font_px = max(9, round(height / 48))
+    font_px = max(9, round(height / 42))
     font = ImageFont.load_default(size=font_px)
+    small = ImageFont.load_default(size=max(8, round(0.85 * font_px)))
     canvas = Image.fromarray(np.ascontiguousarray(image))
     draw = ImageDraw.Draw(canvas)
     ink = (30, 30, 30)
+    edge = round(0.015 * width)
     if title:
-        draw.text((round(0.015 * width), round(0.015 * height)), title, fill=ink, font=font)
+        draw.text((edge, round(0.015 * height)), title, fill=ink, font=font)
+    if subtitle:
+        draw.text((edge, round(0.015 * height) + round(1.3 * font_px)), subtitle, fill=(90, 90, 90), font=small)
     if bar is not None:
         vmin, vmax, label, name = bar
-        edge = round(0.015 * width)
         gap = max(3, font_px // 3)
-        ticks = (f"{vmax:.3g}", f"{vmin:.3g}")
+        ticks = nice_ticks(vmin, vmax)
+        texts = [_tick_text(t, ticks) for t in ticks]
         bar_w = max(6, round(width / 80))
         bar_h = round(0.45 * height)
         # Right-aligned so the longest tick label ends `edge` pixels from the border.
-        x0 = width - edge - round(max(font.getlength(t) for t in ticks)) - gap - bar_w
+        x0 = width - edge - round(max(font.getlength(t) for t in texts)) - gap - bar_w
         y0 = (height - bar_h) // 2
         ramp = (COLORMAPS[name][np.linspace(255, 0, bar_h).round().astype(int)] * 255).round().astype(np.uint8)
         canvas.paste(Image.fromarray(np.repeat(ramp[:, None, :], bar_w, axis=1)), (x0, y0))
         draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline=ink)
-        draw.text((x0 + bar_w + gap, y0), ticks[0], fill=ink, font=font, anchor="lm")
-        draw.text((x0 + bar_w + gap, y0 + bar_h), ticks[1], fill=ink, font=font, anchor="lm")
+        for value, text in zip(ticks, texts):
+            y = y0 + bar_h - (value - vmin) / (vmax - vmin) * bar_h if vmax > vmin else y0 + bar_h / 2
+            draw.line((x0 + bar_w, y, x0 + bar_w + gap - 1, y), fill=ink)
+            draw.text((x0 + bar_w + gap, y), text, fill=ink, font=font, anchor="lm")
         # The label is centred over the bar unless that would run off the right border.
         label_right = min(x0 + bar_w / 2 + font.getlength(label) / 2, width - edge)
         draw.text((label_right, y0 - font_px), label, fill=ink, font=font, anchor="rs")
+    if scale is not None:
+        length, text = scale
+        x0, y = edge, height - edge - font_px
+        tick = max(3, font_px // 3)
+        line_w = max(2, round(height / 360))
+        draw.line((x0, y, x0 + length, y), fill=ink, width=line_w)
+        for x in (x0, x0 + length):
+            draw.line((x, y - tick, x, y + tick), fill=ink, width=line_w)
+        draw.text((x0 + length / 2, y - tick - 2), text, fill=ink, font=font, anchor="ms")
+    if arrow is not None:
+        (x0, y0), (x1, y1), text = arrow
+        colour = (200, 40, 30)
+        line_w = max(2, round(height / 240))
+        draw.line((x0, y0, x1, y1), fill=colour, width=line_w)
+        dx, dy = x1 - x0, y1 - y0
+        norm = math.hypot(dx, dy) or 1.0
+        ux, uy = dx / norm, dy / norm
+        head = max(6.0, 1.2 * font_px)
+        draw.polygon([(x1 + 0.4 * head * ux, y1 + 0.4 * head * uy),
+                      (x1 - head * ux - 0.5 * head * uy, y1 - head * uy + 0.5 * head * ux),
+                      (x1 - head * ux + 0.5 * head * uy, y1 - head * uy - 0.5 * head * ux)], fill=colour)
+        draw.text((x1 + head, y1), text, fill=colour, font=font, anchor="lm")
     return np.asarray(canvas)
 
 

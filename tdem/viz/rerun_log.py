@@ -36,7 +36,27 @@ from tdem.viz.render import Camera, colormap
 MODES = ("save", "serve", "connect")
 COLOR_BY = ("displacement", "velocity", "stage")
 FORCES = ("all", "above_mean", "none")
-DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a viewer started with `rerun` listens
+SERVE_PORT = 9877  # `serve` default: not 9876, or `rerun URL` would hand the stream to itself and exit
+
+# The series, grouped by unit into one plot each: (entity folder, view title, [(name, label, scale)]).
+# `scale` turns the stored SI value into the plotted unit.
+PLOT_GROUPS = (
+    ("stress_kPa", "stress [kPa]", (("vertical_stress", "sigma_v (top cap)", 1e-3),
+                                     ("shear_stress", "tau (bottom cap)", 1e-3),
+                                     ("sigma_1", "sigma_1 (spheres)", 1e-3),
+                                     ("sigma_3", "sigma_3 (spheres)", 1e-3))),
+    ("ratio", "ratios [-]", (("stress_ratio", "tau / sigma_v", 1.0), ("porosity", "porosity", 1.0))),
+    ("strain_pct", "strain [%]", (("shear_strain", "gamma", 100.0),
+                                  ("volumetric_strain", "eps_v (contraction +)", 100.0))),
+    ("angle_deg", "angles from vertical [deg]", (("psi_deg", "psi (stress)", 1.0),
+                                                 ("xi_deg", "xi (strain increment)", 1.0))),
+    ("coordination", "contacts per ball [-]", (("coordination_number", "coordination number", 1.0),)),
+)
+PLOTTED = tuple(name for _, _, series in PLOT_GROUPS for name, _, _ in series)
+# The shear_strain timeline counts in units of 0.01 % (timelines are integers): 1500 = 15 %.
+STRAIN_TIMELINE_UNIT = 1.0e-4
+_SERIES_COLORS = [(214, 39, 40), (31, 119, 180), (44, 160, 44), (148, 103, 189)]
 
 _STAGE_PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40),
                   (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)]
@@ -118,11 +138,12 @@ class RerunLogger:
         mode: the mode in effect ("save" after a failed "connect").
     """
 
-    def __init__(self, run_dir: str | Path, *, mode: str = "save", url: str | None = None, port: int = 9876,
+    def __init__(self, run_dir: str | Path, *, mode: str = "save", url: str | None = None, port: int = SERVE_PORT,
                  color_by: str = "displacement", forces: str = "all", specimen_radius: float | None = None,
                  specimen_height: float | None = None, connect_timeout_s: float = 1.0,
                  recording_id: str | None = None, application_id: str = "tdem", filename: str = "tdem.rrd",
-                 close_timeout_s: float = 3.0):
+                 close_timeout_s: float = 3.0, serve_linger_s: float = 0.0,
+                 color_range: tuple[float, float] | None = None):
         import rerun as rr
 
         if mode not in MODES:
@@ -144,6 +165,10 @@ class RerunLogger:
         self._series_logged: set[str] = set()
         self._stage_colors: dict[str, tuple[int, int, int]] = {}
         self._static_logged = False
+        self._in_shear = False
+        self._frame_size = (specimen_radius, specimen_height) if self._has_eye else None
+        self.color_range = color_range
+        self.linger_s = 0.0  # set below for a live server: how long it stays up after the run [s]
 
         self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
         blueprint = self._blueprint(specimen_radius, specimen_height)
@@ -158,7 +183,9 @@ class RerunLogger:
             server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=port, server_memory_limit="1GiB")
             self._rec.set_sinks(server, file_sink, default_blueprint=blueprint)
             self.url = server.uri
-            print(f"rerun: serving the live recording at {self.url} (open it with `rerun {self.url}`)", flush=True)
+            self.linger_s = float(serve_linger_s)
+            print(f"rerun: serving the live recording at {self.url}; watch it on this machine with: "
+                  f"rerun {self.url}", flush=True)
         elif mode == "connect":
             target = url or DEFAULT_URL
             parts = urllib.parse.urlsplit(target)
@@ -168,15 +195,16 @@ class RerunLogger:
                 self._rec.set_sinks(rr.GrpcSink(target), file_sink, default_blueprint=blueprint)
                 self.url = target
             else:
-                warnings.warn(f"no Rerun viewer answers at {target} ({error}); logging to {self.path} only",
-                              RuntimeWarning, stacklevel=2)
+                warnings.warn(f"no Rerun viewer answers at {target} ({error}); logging to {self.path} only "
+                              "(start one with `rerun`, or use --rerun serve)", RuntimeWarning, stacklevel=2)
                 self._rec.set_sinks(file_sink, default_blueprint=blueprint)
                 self.mode = "save"
         else:
             self._rec.set_sinks(file_sink, default_blueprint=blueprint)
 
-    def _blueprint(self, specimen_radius: float | None, specimen_height: float | None):
-        """3D view (white, eye above-front), full-history time series, bar-chart and polar roses."""
+    def _blueprint(self, specimen_radius: float | None, specimen_height: float | None, *,
+                   timeline: str = "step"):
+        """3D view, one time-series plot per unit, roses, legend; opens on `timeline` at its latest time."""
         import rerun.blueprint as rrb
 
         eye = None
@@ -187,20 +215,31 @@ class RerunLogger:
         # Without an explicit view range the time series shows only the latest ~1000 steps (pitfall P2).
         full_history = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
                                                              end=rrb.TimeRangeBoundary.cursor_relative()))
+        x_name = "shear strain [0.01 %]" if timeline == "shear_strain" else timeline
+        plots = [rrb.TimeSeriesView(origin=f"/plots/{folder}", name=f"{title} vs {x_name}", axis_x=full_history)
+                 for folder, title, _ in PLOT_GROUPS]
         return rrb.Blueprint(
             rrb.Horizontal(
-                rrb.Spatial3DView(origin="/world", name="specimen", background=[255, 255, 255], eye_controls=eye),
                 rrb.Vertical(
-                    rrb.TimeSeriesView(origin="/plots", name="measurements", axis_x=full_history),
+                    rrb.Spatial3DView(origin="/world", name="specimen (particles, rings, caps, forces)",
+                                      background=[255, 255, 255], eye_controls=eye),
+                    rrb.TextDocumentView(origin="/legend", name="legend"),
+                    row_shares=[6, 1],
+                ),
+                rrb.Vertical(
+                    rrb.Grid(*plots, grid_columns=2),
                     rrb.Horizontal(
-                        rrb.BarChartView(origin="/rose/force/bar", name="mean normal force per bin [N]"),
-                        rrb.BarChartView(origin="/rose/density/bar", name="contact fraction per bin"),
-                        rrb.Spatial2DView(origin="/rose/polar", name="force rose, x-z plane"),
+                        rrb.BarChartView(origin="/rose/force/bar",
+                                         name="mean normal force [N] per 10-deg bin of contact angle"),
+                        rrb.BarChartView(origin="/rose/density/bar",
+                                         name="contacts [%] per 10-deg bin of contact angle"),
+                        rrb.Spatial2DView(origin="/rose/polar", name="force rose, x-z plane (90 deg = vertical)"),
                     ),
                     row_shares=[3, 2],
                 ),
-                column_shares=[3, 2],
+                column_shares=[1, 1],
             ),
+            rrb.TimePanel(timeline=timeline, play_state="following"),
             collapse_panels=True,
         )
 
@@ -210,29 +249,63 @@ class RerunLogger:
             colour = self._stage_colors.setdefault(
                 frame.stage, _STAGE_PALETTE[len(self._stage_colors) % len(_STAGE_PALETTE)])
             return np.tile(np.asarray(colour, dtype=np.uint8), (frame.particle_count, 1))
-        vector = frame.displacement if self.color_by == "displacement" else frame.velocity
-        return colormap(np.linalg.norm(vector, axis=1))
+        lo, hi = self._value_range(frame)
+        return colormap(self._values(frame), lo, hi)
 
-    def log(self, frame: Frame) -> None:
-        """Log one frame at its step and simulated time."""
+    def _values(self, frame: Frame) -> np.ndarray:
+        vector = frame.displacement if self.color_by == "displacement" else frame.velocity
+        return np.linalg.norm(vector, axis=1)
+
+    def _value_range(self, frame: Frame) -> tuple[float, float]:
+        if self.color_range is not None and self.color_range[1] > self.color_range[0]:
+            return self.color_range
+        values = self._values(frame)
+        return (0.0, float(values.max())) if values.size else (0.0, 1.0)
+
+    def _set_times(self, step: int, time: float, stage: str, shear_strain: float | None) -> None:
+        rec = self._rec
+        rec.set_time("step", sequence=int(step))
+        rec.set_time("sim_time", duration=float(time))
+        if stage == "shear" and shear_strain is not None and np.isfinite(shear_strain):
+            if not self._in_shear and self._frame_size is not None:
+                # From now on the plots read against shear strain; a saved file opens that way too.
+                rec.send_blueprint(self._blueprint(*self._frame_size, timeline="shear_strain"))
+            self._in_shear = True
+            rec.set_time("shear_strain", sequence=int(round(shear_strain / STRAIN_TIMELINE_UNIT)))
+        else:
+            rec.disable_timeline("shear_strain")
+
+    def log_series(self, step: int, time: float, stage: str, values: dict[str, float]) -> None:
+        """Log the series of one record (cheap: a few scalars) under /plots/<unit>/<name>."""
         rr, rec = self._rr, self._rec
+        self._set_times(step, time, stage, values.get("shear_strain"))
+        for folder, _, series in PLOT_GROUPS:
+            for k, (name, label, scale) in enumerate(series):
+                value = values.get(name)
+                if value is None or not np.isfinite(value):
+                    continue
+                entity = f"/plots/{folder}/{name}"
+                if entity not in self._series_logged:
+                    rec.log(entity, rr.SeriesLines(names=label, widths=2, colors=_SERIES_COLORS[k]), static=True)
+                    self._series_logged.add(entity)
+                rec.log(entity, rr.Scalars(float(value) * scale))
+
+    def log(self, frame: Frame, *, series: bool = True) -> None:
+        """Log one frame (3-D scene, roses, legend and, with `series`, its scalars) at its step and time."""
+        rr, rec = self._rr, self._rec
+        self._frame_size = (frame.specimen_radius, max(frame.specimen_height, 1e-9))
         if not self._has_eye:
-            rec.send_blueprint(self._blueprint(frame.specimen_radius, max(frame.specimen_height, 1e-9)))
+            rec.send_blueprint(self._blueprint(*self._frame_size))
             self._has_eye = True
         if not self._static_logged:
-            ring = np.linspace(0.0, 2.0 * np.pi, 65)
-            rec.log("/rose/polar/reference", rr.LineStrips2D(
-                [np.stack([np.cos(ring), -np.sin(ring)], axis=1), [[-1.0, 0.0], [1.0, 0.0]], [[0.0, -1.0], [0.0, 1.0]]],
-                radii=0.004, colors=[200, 200, 200]), static=True)
-            self._static_logged = True
+            self._log_static()
         # Radii are static (logged once) and combine with the positions logged each frame;
         # they are re-logged only if the particle count changes.
         if self._radii_count != frame.particle_count:
             rec.log("/world/particles", rr.Points3D.from_fields(radii=frame.radius.astype(np.float32)), static=True)
             self._radii_count = frame.particle_count
 
-        rec.set_time("step", sequence=frame.step)
-        rec.set_time("sim_time", duration=frame.time)
+        self._set_times(frame.step, frame.time, frame.stage, frame.scalars.get("shear_strain"))
         rec.log("/world/particles", rr.Points3D(frame.position.astype(np.float32),
                                                 colors=self._particle_colors(frame)))
         line_radius = 0.004 * frame.specimen_radius
@@ -241,36 +314,72 @@ class RerunLogger:
                                                     radii=line_radius, colors=_RING_COLOR))
         rec.log("/world/caps", rr.LineStrips3D(cap_outlines(frame).astype(np.float32),
                                                radii=1.5 * line_radius, colors=_CAP_COLOR))
-        self._log_forces(frame)
+        force_range = self._log_forces(frame)
         if frame.rose_bin_deg.shape[0]:
             rec.log("/rose/force/bar", rr.BarChart(frame.rose_mean_force, abscissa=frame.rose_bin_deg,
                                                    color=[200, 90, 30]))
-            rec.log("/rose/density/bar", rr.BarChart(frame.rose_density, abscissa=frame.rose_bin_deg,
+            rec.log("/rose/density/bar", rr.BarChart(100.0 * frame.rose_density, abscissa=frame.rose_bin_deg,
                                                      color=[60, 110, 190]))
             rec.log("/rose/polar/force", rr.LineStrips2D(
                 [_polar_curve(frame.rose_bin_deg, frame.rose_mean_force)], radii=0.01, colors=[200, 90, 30]))
-        for name, value in frame.scalars.items():
-            entity = f"/plots/{name}"
-            if name not in self._series_logged:
-                rec.log(entity, rr.SeriesLines(names=name, widths=2,
-                                               colors=_STAGE_PALETTE[len(self._series_logged) % len(_STAGE_PALETTE)]),
-                        static=True)
-                self._series_logged.add(name)
-            rec.log(entity, rr.Scalars(value))
+        rec.log("/legend", rr.TextDocument(self._legend(frame, force_range), media_type="text/markdown"))
+        if series:
+            self.log_series(frame.step, frame.time, frame.stage, frame.scalars)
 
-    def _log_forces(self, frame: Frame) -> None:
-        """Contact segments with radius 0.2 x median particle radius x force / mean force [m]."""
+    def _log_static(self) -> None:
+        """The polar rose's reference circle, axes and angle labels (every 30 deg; 90 = vertical)."""
+        rr, rec = self._rr, self._rec
+        ring = np.linspace(0.0, 2.0 * np.pi, 65)
+        rec.log("/rose/polar/reference", rr.LineStrips2D(
+            [np.stack([np.cos(ring), -np.sin(ring)], axis=1), [[-1.0, 0.0], [1.0, 0.0]], [[0.0, -1.0], [0.0, 1.0]]],
+            radii=0.004, colors=[200, 200, 200]), static=True)
+        angles = np.arange(0, 360, 30)
+        theta = np.radians(angles)
+        rec.log("/rose/polar/angles", rr.Points2D(
+            np.stack([1.12 * np.cos(theta), -1.12 * np.sin(theta)], axis=1), radii=0.01, colors=[120, 120, 120],
+            labels=[f"{a} deg" for a in angles], show_labels=True), static=True)
+        self._static_logged = True
+
+    def _legend(self, frame: Frame, force_range: tuple[float, float] | None) -> str:
+        if self.color_by == "stage":
+            particles = "one colour per stage: " + ", ".join(self._stage_colors)
+        else:
+            lo, hi = self._value_range(frame)
+            unit, scale = ("mm", 1e3) if self.color_by == "displacement" else ("mm/s", 1e3)
+            particles = (f"|{self.color_by}| {lo * scale:.3g} to {hi * scale:.3g} {unit} "
+                         "(viridis: dark purple low, yellow high)")
+        text = f"**particles**: {particles}"
+        if force_range is not None:
+            text += (f"  \n**forces** ({self.forces.replace('_', ' ')}): normal force {force_range[0]:.3g} to "
+                     f"{force_range[1]:.3g} N (width and colour: grey weak, dark red strong)")
+        values = frame.scalars
+        if "shear_strain" in values and frame.stage == "shear":
+            text += (f"  \n**{frame.stage}**, step {frame.step}: gamma {100 * values['shear_strain']:.2f} %, "
+                     f"tau/sigma_v {values.get('stress_ratio', float('nan')):.3f}")
+        return text
+
+    def _log_forces(self, frame: Frame) -> tuple[float, float] | None:
+        """Contact segments, radius 0.05 x median particle radius x force / mean (0.3 to 3 x) [m].
+
+        Thin enough that the balls stay readable; returns the colour range [N] (None when not logged).
+        """
         rr = self._rr
         force = frame.contact_force
         if self.forces == "none":
-            return
+            return None
         mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
         keep = force > mean if self.forces == "above_mean" else np.ones(force.shape, dtype=bool)
-        base = 0.2 * float(np.median(frame.radius)) if frame.particle_count else 1e-4
+        base = 0.05 * float(np.median(frame.radius)) if frame.particle_count else 1e-4
+        top = float(np.max(force, initial=0.0))
         self._rec.log("/world/forces", rr.LineStrips3D(
             frame.contact_segments[keep].astype(np.float32),
-            radii=(base * force[keep] / mean).astype(np.float32),
-            colors=colormap(force[keep], 0.0, float(np.max(force, initial=0.0)), name="force")))
+            radii=(base * np.clip(force[keep] / mean, 0.3, 3.0)).astype(np.float32),
+            colors=colormap(force[keep], 0.0, top, name="force")))
+        return 0.0, top
+
+    def flush(self) -> None:
+        """Everything logged so far to the file and the server (a lingering ``serve`` calls this)."""
+        self._rec.flush(timeout_sec=self.close_timeout_s)
 
     def close(self) -> None:
         """Flush everything to the file (and viewer) and end the recording; stops a "serve" server."""
