@@ -206,6 +206,7 @@ class ProgressSink:
         self._bar = None
         self._t_stage = self._f_stage = 0.0
         self._t_last, self._step_last = 0.0, 0
+        self._t_end: float | None = None  # clock at the last stage end
         self._run = None
         self._done: list[int] = []
         self._peak: tuple[float, float] | None = None  # (stress ratio, shear strain) in shear
@@ -220,8 +221,11 @@ class ProgressSink:
     def _start_stage(self, run, stage_index: int, now: float, fraction: float) -> None:
         self._close_bar()
         self._stage = stage_index
-        self._t_stage, self._f_stage = now, fraction
-        self._t_last, self._step_last = now, run.sim.state.step
+        if self._t_end is not None:  # the stage began when the previous one ended, at fraction 0
+            self._t_stage, self._f_stage = self._t_end, 0.0
+        else:  # the first record seen (a run's first, or a resumed one's)
+            self._t_stage, self._f_stage = now, fraction
+            self._t_last, self._step_last = now, run.sim.state.step
         if self.tty:
             from tqdm import tqdm
 
@@ -284,6 +288,7 @@ class ProgressSink:
 
     def stage_end(self, run, stage_index: int) -> None:
         self._run = run
+        self._t_end = self.clock()
         if self._bar is not None:
             self._bar.n = self.BAR_TOTAL
             self._bar.refresh()

@@ -404,9 +404,16 @@ class GenerateStage(Stage):
                 f"top cap {self.servo.stress / 1e3:.1f} kPa (servo target {self.config.stress / 1e3:.1f} kPa)")
 
     def fraction(self, run: Run) -> float | None:
-        # The expansion increments, each a fixed number of cycles; the relaxation after them is open-ended.
-        done = self.done_increments + min(1.0, (run.sim.state.step - self.last_increment) / self.config.cycles)
-        return min(1.0, done / (self.config.increments + 1))
+        # The expansion increments (a fixed number of cycles each), then one more share for the
+        # relaxation: the max overlap falling to its tolerance, on a log scale.
+        share = 1.0 / (self.config.increments + 1)
+        if self.done_increments < self.config.increments:
+            partial = min(1.0, (run.sim.state.step - self.last_increment) / self.config.cycles)
+            return (self.done_increments + partial) * share
+        if math.isfinite(self.overlap) and not math.isfinite(getattr(self, "first_overlap", math.inf)):
+            self.first_overlap = self.overlap
+        relaxed = _log_fraction(getattr(self, "first_overlap", math.inf), self.overlap, self.config.overlap_tolerance)
+        return 1.0 - share + share * (relaxed or 0.0)
 
 
 class SettleStage(Stage):

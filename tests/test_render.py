@@ -252,3 +252,99 @@ def test_mp4_without_ffmpeg_falls_back_to_gif(tmp_path):
     with pytest.warns(RuntimeWarning, match="imageio-ffmpeg"):
         out = assemble_animation([path], tmp_path / "a.mp4")
     assert out == tmp_path / "a.gif" and out.is_file()
+
+
+# ---------------------------------------------------------------------------- frames for a talk (issue 10)
+
+
+def test_nice_ticks_are_round_and_inside_the_range():
+    from tdem.viz.render import nice_ticks
+
+    assert nice_ticks(0.0, 2.9) == [0.0, 1.0, 2.0]  # raw step 0.725 -> 1
+    assert nice_ticks(0.0, 9.52e-2) == pytest.approx([0.0, 0.025, 0.05, 0.075])
+    assert nice_ticks(0.7, 1.38) == pytest.approx([0.8, 1.0, 1.2])
+    for lo, hi in ((0.0, 1e-4), (3.0, 1234.0), (0.5, 0.51)):
+        ticks = nice_ticks(lo, hi)
+        step = ticks[1] - ticks[0]
+        mantissa = step / 10 ** math.floor(math.log10(step))
+        assert 2 <= len(ticks) <= 7 and all(lo - 1e-12 <= t <= hi + 1e-12 for t in ticks)
+        assert any(abs(mantissa - m) < 1e-9 for m in (1.0, 2.0, 2.5, 5.0))
+
+
+def test_the_title_holds_stage_strain_stress_ratio_and_vertical_stress():
+    import dataclasses
+
+    from tdem.viz.render import frame_title
+
+    frame = dataclasses.replace(example_frame(n=10, step=1234, stage="shear"),
+                                scalars={"shear_strain": 0.125, "stress_ratio": 0.5123, "vertical_stress": 199_800.0})
+    title = frame_title(frame)
+    assert title.startswith("shear") and "gamma = 12.50 %" in title and "tau/sigma_v = 0.512" in title
+    assert "sigma_v = 199.8 kPa" in title and "step 1234" in title
+    before = frame_title(dataclasses.replace(frame, stage="consolidate"))
+    assert "gamma" not in before and "sigma_v = 199.8 kPa" in before
+
+
+def colour_bar_column(image):
+    """The colour-bar column of an annotated frame (its pixels and its tick labels to the right)."""
+    height, width = image.shape[:2]
+    return image[:, int(0.8 * width):]
+
+
+def test_one_colour_range_serves_every_frame_of_a_rendered_run(tmp_path):
+    from tdem.viz.frames import value_ranges
+
+    write_results(tmp_path / "results.h5")
+    with h5py.File(tmp_path / "results.h5", "a") as h5:  # the second snapshot moved 3x as far
+        h5["snapshots/100/displacement"][...] *= 3.0
+        largest = max(np.linalg.norm(h5[f"snapshots/{s}/displacement"][()], axis=1).max() for s in (0, 100))
+    (lo, hi), (flo, fhi) = value_ranges(tmp_path / "results.h5", "displacement")
+    assert (lo, hi) == (0.0, pytest.approx(largest)) and (flo, fhi) == (0.0, pytest.approx(3.0))
+    out = render_run(tmp_path, views=("cutaway", "forces"), resolution=(320, 180), animate=True, fps=5)
+    for view in ("cutaway", "forces"):
+        first, second = (iio.imread(p) for p in out.frames[view])
+        # Same range -> same bar and the same tick labels, pixel for pixel, although the data differ.
+        np.testing.assert_array_equal(colour_bar_column(first), colour_bar_column(second))
+        animation = iio.imread(out.animations[view], index=None)
+        assert animation.shape[0] == 2
+    # Per-frame ranges (the old behaviour) would have given different bars: the test can tell.
+    renderer = Renderer(320, 180)
+    with h5py.File(tmp_path / "results.h5", "r") as h5:
+        frames = [frame_from_snapshot(h5, s) for s in (0, 100)]
+    camera = Camera.for_specimen(0.035, 0.02, resolution=(320, 180))
+    own = [renderer.render_cutaway(f, camera) for f in frames]
+    assert not np.array_equal(colour_bar_column(own[0]), colour_bar_column(own[1]))
+
+
+def test_the_slice_view_draws_the_slab_balls_under_its_chains(small):
+    camera = Camera.for_specimen(0.006, 0.004, resolution=(320, 180), azimuth_deg=-90.0, elevation_deg=0.0,
+                                 orthographic=True)
+    inside = [[-0.002, 0.0, 0.002], [0.002, 0.0, 0.002]]  # both in the slab
+    far = [[0.0, 0.004, 0.003]]  # outside |y| <= 2 mm: not drawn
+    frame = sphere_frame(inside + far, 0.001, segments=[inside], force=[1.0], specimen_radius=0.006)
+    image = small.render_forces(frame, camera, slab_half_width=0.002, legend=False)
+    bare = small.render_forces(frame, camera, slab_half_width=0.002, legend=False, particles=False)
+
+    def greyish(img):  # shaded SLICE_COLOR: r ~ g ~ b, darker than the background
+        rgb = img.reshape(-1, 3).astype(int)
+        return np.count_nonzero((np.ptp(rgb, axis=1) <= 12) & (rgb[:, 0] < 250) & (rgb[:, 0] > 60))
+
+    assert greyish(image) > greyish(bare) + 200  # two balls of ~15 px radius
+    # The ball outside the slab leaves its pixel white; the chain is drawn over the balls it joins.
+    row, col = pixel_of(camera, far[0])
+    assert tuple(bare[row, col]) == WHITE and tuple(image[row, col]) == WHITE
+    row, col = pixel_of(camera, [0.0, 0.0, 0.002])
+    assert not np.ptp(image[row, col].astype(int)) <= 12, "the force chain should cover the balls"
+
+
+def test_the_legend_draws_a_scale_bar_of_the_stated_length_and_the_shear_arrow(small):
+    from tdem.viz.render import _guides
+
+    camera = Camera.for_specimen(0.035, 0.02, resolution=(320, 180), azimuth_deg=-90.0, elevation_deg=0.0,
+                                 orthographic=True)
+    guides = _guides(example_frame(n=5), camera)
+    length_px, text = guides["scale"]
+    assert text == "10 mm"  # 1-2-5 series at or below half the radius (17.5 mm)
+    assert length_px == pytest.approx(0.010 * camera.focal_px, rel=1e-9)  # orthographic: exact px per m
+    (x0, y0), (x1, y1), label = guides["arrow"]
+    assert x1 > x0 and abs(y1 - y0) < 1e-6 and "shear" in label  # +x is to the right in this side view

@@ -684,7 +684,8 @@ def _guides(frame: Frame, camera: Camera) -> dict:
 
     The scale bar (1, 2 or 5 x 10^k mm, about a quarter of the specimen
     diameter) is measured at the specimen axis (exact for an orthographic
-    camera); the arrow runs along +x (the shear direction) under the bottom cap.
+    camera); the arrow points along +x (the shear direction) as it appears at the bottom cap, centred in
+    the band under the specimen.
     """
     radius, height = frame.specimen_radius, max(frame.specimen_height, 1e-9)
     bottom = np.asarray(frame.cap_bottom_position, float)
@@ -693,8 +694,14 @@ def _guides(frame: Frame, camera: Camera) -> dict:
     right = camera.basis()[0]
     a, b = camera.project(np.stack([centre, centre + length * right]))
     scale_px = float(np.linalg.norm(b - a))
-    base = np.array([bottom[0], bottom[1], bottom[2] - 0.12 * height])
-    start, end = camera.project(np.stack([base - [0.45 * radius, 0.0, 0.0], base + [0.45 * radius, 0.0, 0.0]]))
+    # The arrow: the image direction of +x at the bottom cap, drawn in the free band under the specimen.
+    ends = camera.project(np.stack([bottom, bottom + [radius, 0.0, 0.0]]))
+    direction = ends[1] - ends[0]
+    direction = direction / (np.linalg.norm(direction) or 1.0)
+    middle = np.array([0.5 * camera.width, 0.9 * camera.height])
+    half = 0.1 * camera.width * direction
+    half = half * min(1.0, 0.04 * camera.height / max(abs(half[1]), 1e-9))  # stay inside the band
+    start, end = middle - half, middle + half
     return {"scale": (scale_px, f"{length * 1e3:g} mm"), "arrow": (tuple(start), tuple(end), "shear (+x)")}
 
 
@@ -810,7 +817,8 @@ def annotate(image: np.ndarray, *, title: str | None = None, subtitle: str | Non
         draw.polygon([(x1 + 0.4 * head * ux, y1 + 0.4 * head * uy),
                       (x1 - head * ux - 0.5 * head * uy, y1 - head * uy + 0.5 * head * ux),
                       (x1 - head * ux + 0.5 * head * uy, y1 - head * uy - 0.5 * head * ux)], fill=colour)
-        draw.text((x1 + head, y1), text, fill=colour, font=font, anchor="lm")
+        draw.text((x1 + 0.9 * head * ux + 0.6 * head, y1 + 0.9 * head * uy), text, fill=colour, font=font,
+                  anchor="lm")
     return np.asarray(canvas)
 
 
