@@ -101,6 +101,8 @@ def _parser() -> argparse.ArgumentParser:
     show.add_argument("config", nargs="?", help="TOML config file (default: the embedded quick case)")
     show.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                       help="override a config value, as for tdem run")
+    show.add_argument("--reference", action="store_true",
+                      help="print the reference of every key (unit, default, allowed values) as Markdown")
     render = sub.add_parser("render", help="render PNG frames (and an animation) from a run's snapshots")
     render.add_argument("run_dir", help="a directory holding results.h5")
     render.add_argument("--view", action="append", choices=("cutaway", "forces", "slice", "all"),
@@ -358,6 +360,11 @@ def _load_config(args: argparse.Namespace, extra: tuple[str, ...] = ()):
 
 
 def _show_config(args: argparse.Namespace) -> int:
+    if args.reference:
+        from .config_reference import reference_markdown
+
+        sys.stdout.write(reference_markdown())
+        return EXIT_OK
     config = _load_config(args)
     sys.stdout.write(effective_toml(config))
     return EXIT_OK
