@@ -125,8 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     """The ``tdem`` command; returns its exit code and never lets a traceback reach the screen."""
     interrupts = Interrupts().install()
     context: dict = {"lock": None, "dir": None}
-    shown = warnings.showwarning
-    warnings.showwarning = _one_line_warning
+    # Only the text warnings print to stderr is changed: a caller that records warnings
+    # (pytest.warns, catch_warnings(record=True)) still gets the warning objects.
+    formatted = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
         try:
             args = _parser().parse_args(argv)
@@ -167,13 +169,12 @@ def main(argv: list[str] | None = None) -> int:
         if lock is not None:
             lock.release()
         interrupts.restore()
-        warnings.showwarning = shown
+        warnings.formatwarning = formatted
 
 
-def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    """A warning on the command line: ``tdem: warning: TEXT``, one line, no Python source."""
-    text = " ".join(str(message).split())
-    print(f"tdem: warning: {text}", file=file or sys.stderr)
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """A warning on the command line: ``tdem: warning: TEXT``, one line, no Python source line."""
+    return "tdem: warning: " + " ".join(str(message).split()) + "\n"
 
 
 def _internal_error(err: BaseException, context: dict) -> int:

@@ -160,10 +160,12 @@ record_every = 200
 
 @pytest.mark.slow
 def test_the_strain_shown_is_the_strain_stored_on_a_circle_path_and_viz_flags_are_stored(tmp_path, capsys):
+    import subprocess
+    import sys
+
     import h5py
     import numpy as np
 
-    from tdem import cli
     from tdem.config import load_text
 
     cfg = tmp_path / "circle.toml"
@@ -174,9 +176,12 @@ def test_the_strain_shown_is_the_strain_stored_on_a_circle_path_and_viz_flags_ar
     with socket.socket() as probe:  # a port with nothing listening: a dead viewer URL
         probe.bind(("127.0.0.1", 0))
         dead = f"rerun+http://127.0.0.1:{probe.getsockname()[1]}/proxy"
-    assert cli.main(["run", str(cfg), "--out", str(out), "--frame-every", "100000", "--log-every", "7",
-                     "--rerun", "connect", dead]) == 0
-    err = capsys.readouterr().err
+    # The command as a user runs it (stderr not a terminal: plain lines; warnings as printed).
+    done = subprocess.run([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out), "--frame-every",
+                           "100000", "--log-every", "7", "--rerun", "connect", dead],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    err = done.stderr
     # The dead URL is one clean line: no RuntimeWarning, no Python source line.
     (warning,) = [line for line in err.splitlines() if "no Rerun viewer" in line]
     assert warning.startswith("tdem: warning: no Rerun viewer answers at " + dead)
@@ -220,7 +225,60 @@ def test_version_and_one_line_warnings(capsys):
 
     assert cli.main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"tdem {__version__}"
-    cli._one_line_warning(RuntimeWarning("no Rerun viewer answers at x\n(refused)"), RuntimeWarning, "f.py", 3)
+    text = cli._one_line_warning(RuntimeWarning("no Rerun viewer answers at x\n(refused)"), RuntimeWarning, "f.py", 3)
+    assert text == "tdem: warning: no Rerun viewer answers at x (refused)\n"
+    assert warnings.formatwarning is not cli._one_line_warning  # main() puts the default back
+
+
+@pytest.mark.slow
+def test_serve_stays_up_after_the_run_and_a_late_viewer_gets_the_whole_run(tmp_path, capsys):
+    import socket
+    import subprocess
+    import sys
+    import threading
+    import time
+    from pathlib import Path
+
+    import h5py
+    from rerun.chunk import RrdReader
+
+    from tdem import cli
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    cfg = tmp_path / "circle.toml"
+    cfg.write_text(TINY_CIRCLE.replace("cycles = 0.5", "cycles = 0.1"))
+    out = tmp_path / "run"
+    got: dict = {}
+
+    def late_viewer():  # starts only once the run is over (its lock released), then saves what it is sent
+        while not (out / "results.h5").is_file() or (out / "run.lock").exists():
+            time.sleep(0.2)
+        rerun = str(Path(sys.executable).with_name("rerun"))
+        client = subprocess.Popen([rerun, "download", f"rerun+http://127.0.0.1:{port}/proxy", "-o",
+                                   str(tmp_path / "late")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(4.0)
+        client.kill()
+        client.wait()
+        steps = set()
+        for path in (tmp_path / "late").glob("*.rrd"):
+            for chunk in RrdReader(path).stream():
+                # gamma is finite at every record (0 before shear; tau/sigma_v is not while sigma_v is 0)
+                if chunk.entity_path == "/plots/strain_pct/shear_strain" and not chunk.is_static:
+                    steps.update(chunk.to_record_batch().column("step").to_pylist())
+        got["steps"] = steps
+
+    viewer = threading.Thread(target=late_viewer, daemon=True)
+    viewer.start()
+    start = time.monotonic()
+    assert cli.main(["run", str(cfg), "--out", str(out), "--rerun", "serve", "--rerun-port", str(port),
+                     "--serve-linger", "8"]) == 0
+    viewer.join(30)
     err = capsys.readouterr().err
-    assert err == "tdem: warning: no Rerun viewer answers at x (refused)\n"
-    assert warnings.showwarning is not cli._one_line_warning  # main() puts the default back
+    assert f"still serving the recording at rerun+http://127.0.0.1:{port}/proxy for 8 s" in err
+    with h5py.File(out / "results.h5", "r") as f:
+        recorded = set(f["series/step"][()].tolist())
+    # Every record of the run, the first stage's included, reached the viewer that came after the end.
+    assert got.get("steps") == recorded
+    assert time.monotonic() - start > 8.0
