@@ -154,12 +154,6 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # noqa: BLE001 - the one place internal errors are reported
         from .rundir import OutputError
 
-        if interrupts.pending is not None and not interrupts.running:
-            # The start-up signal landed inside an extension module's initialisation
-            # (Taichi's), which reports it as its own ImportError: it is still the signal.
-            stop = Interrupted(interrupts.pending)
-            print(f"\ntdem: {stop} received during start-up; nothing was written", file=sys.stderr)
-            return stop.code
         if isinstance(err, (BadInput, OutputError)):
             print(f"tdem: {err}", file=sys.stderr)
             return EXIT_BAD_INPUT

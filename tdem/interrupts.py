@@ -94,6 +94,22 @@ class Interrupts:
              "before (whole records, the last complete checkpoint)\n")
         os._exit(exit_code(signum))
 
+    @staticmethod
+    @contextlib.contextmanager
+    def held():
+        """Stop signals held back by the kernel while the block runs and delivered right after it:
+        for importing an extension module (Taichi's), whose initialisation a signal would turn into
+        an ImportError (Taichi's core also reacts to signals while it loads)."""
+        try:
+            previous = signal.pthread_sigmask(signal.SIG_BLOCK, set(SIGNALS))
+        except (AttributeError, OSError, ValueError):  # no pthread_sigmask here
+            yield
+            return
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
     @contextlib.contextmanager
     def critical(self):
         """A block a second signal must not cut (it exits right after the block instead)."""

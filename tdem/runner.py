@@ -448,7 +448,8 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
         if options.from_dir is not None:
             source = _from_source(config, options)
 
-    from . import io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
+    with Interrupts.held():  # a signal now is delivered after the import, as Interrupted
+        from . import io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
 
     arch = runtime.init(config.simulation.arch)
     stage_list = stages.build_stages(config)

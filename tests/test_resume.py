@@ -7,6 +7,7 @@ interrupted runs start ``--from`` its consolidation, so only their shear
 included, must be byte-identical to the reference's.
 """
 
+import re
 import signal
 import socket
 import subprocess
@@ -109,9 +110,19 @@ class Watch:
         self.thread.start()
 
     def until(self, text: str, timeout: float = 120.0) -> None:
+        self.until_line(lambda line: text in line, text, timeout)
+
+    def until_shear(self, percent: float, timeout: float = 120.0) -> None:
+        """Wait for a progress line of the shear stage at or past ``percent`` of its target."""
+        def past(line: str) -> bool:
+            found = re.search(r"\[\d+/\d+ shear\]\s+([\d.]+) %", line)
+            return found is not None and float(found.group(1)) >= percent
+        self.until_line(past, f"shear at {percent} %", timeout)
+
+    def until_line(self, accept, text: str, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if any(text in line for line in list(self.lines)):
+            if any(accept(line) for line in list(self.lines)):
                 return
             if self.proc.poll() is not None and not self.thread.is_alive():
                 break
@@ -154,7 +165,7 @@ def test_a_signal_in_shear_saves_and_the_resumed_run_is_byte_identical(reference
     out = tmp_path / "run"
     proc = start_from_consolidate(reference, out)
     watch = Watch(proc)
-    watch.until("shear] step 1000/")
+    watch.until_shear(16.7)  # 1,000 of the shear's 6,000 steps
     proc.send_signal(signum)
     returncode, err = watch.finish()
     assert returncode == code, err
@@ -175,7 +186,7 @@ def test_after_sigkill_the_run_resumes_from_its_last_checkpoint_byte_identical(r
     out = tmp_path / "run"
     proc = start_from_consolidate(reference, out)
     watch = Watch(proc)
-    watch.until("shear] step 2400/")
+    watch.until_shear(40.0)  # 2,400 of 6,000 steps: past the checkpoints at 1,000 and 2,000
     proc.kill()
     watch.finish()
     checkpoints = sorted((out / "checkpoints").glob("step-*.h5"))
@@ -189,7 +200,7 @@ def test_a_second_signal_ends_at_once_and_damages_nothing(reference, tmp_path):
     out = tmp_path / "run"
     proc = start_from_consolidate(reference, out)
     watch = Watch(proc)
-    watch.until("shear] step 1000/")
+    watch.until_shear(16.7)  # 1,000 of the shear's 6,000 steps
     proc.send_signal(signal.SIGTERM)
     time.sleep(0.002)
     proc.send_signal(signal.SIGTERM)
