@@ -5,8 +5,8 @@ Control the stages write) runs, in order: every ball's listed contacts and
 its contacts with each boundary; the gather and integration of the balls;
 each boundary's reduction and motion. Its arrays are packed (tdem.storage), so
 one launch passes about twenty ndarrays where the three kernels it replaces
-passed about fifty. There is no host
-round-trip in a step: the rebuild check reads the device's displacement
+passed about fifty. There is no host round-trip in a step: the rebuild
+check reads the device's displacement
 record only every few steps, as many as the fastest particle allows (it may
 use at most a quarter of the remaining half-skin a step at twice its last
 speed), never more than MAX_CHECK_INTERVAL.
@@ -173,6 +173,24 @@ class Simulation:
                              emod, planes.block_load, self._servo_out)
         load, stiffness, height = self._servo_out.to_numpy()
         return float(load), float(stiffness), float(height)
+
+    def device_bytes(self) -> int:
+        """Bytes of the solver's device arrays (state, contact list, reverse list, cell grid, boundaries)."""
+        s = self.state
+        arrays = [s.pv, s.ps, s.motion, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
+                  s.planes.fg, s.planes.fv, s.planes.fa, s.planes.block_load, s.rings.rv, s.rings.bv, s.rings.bi,
+                  s.rings.block, self.model.pebble_offset, self.model.ring_mass]
+        grid = self.search.grid
+        if grid is not None:
+            arrays += [grid.cell_of, grid.cell_start, grid.cell_fill, grid.block_offset, grid.cell_particles]
+        if self.search._spare is not None:
+            arrays += [self.search._spare.count, self.search._spare.sv, self.search._spare.si]
+        total = 0
+        for a in arrays:
+            components = 3 if isinstance(a, ti.lang.matrix.VectorNdarray) else 1
+            element = 4 if a.dtype in (ti.i32, ti.f32) else 8
+            total += int(np.prod(a.shape)) * components * element
+        return total
 
     def restore(self, arrays: dict[str, np.ndarray]) -> None:
         """Load a state exported by State.to_arrays and continue from it exactly."""

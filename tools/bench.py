@@ -141,8 +141,9 @@ def main() -> None:
           f"{args.steps} steps, {rebuilds} rebuilds")
     print(f"  step kernel (one launch: contacts, gather, integration, boundaries) {kernel_ms:.3f} ms, "
           f"one rebuild {rebuild_ms:.3f} ms (amortised {rebuild_ms * rebuilds / args.steps:.3f} ms/step)")
-    print(f"peak resident memory: {peak_rss_mb:.0f} MB ({peak_rss_mb / n * 1e6 / 1024:.2f} GB per million balls, "
-          f"Taichi runtime included)")
+    device_mb = sim.device_bytes() / 2**20
+    print(f"solver arrays: {device_mb:.1f} MB ({device_mb / n * 1e6 / 1024:.2f} GB per million balls); "
+          f"peak resident memory of the process {peak_rss_mb:.0f} MB (Python and the Taichi runtime included)")
     print(f"best chunk: {n * args.steps / best:.3e} particle-steps/s")
     print(f"particle-steps/s: {n * args.steps / wall:.3e}  (N={n}, contacts/particle={contacts_pp:.2f}, "
           f"arch={args.arch}, median chunk)")
