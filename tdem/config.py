@@ -137,20 +137,48 @@ class GenerateStage:
     increments: int = _f(5, gt=0, doc="radius expansion increments")
     cycles: int = _f(400, gt=0, doc="steps after each increment")
     overlap_tolerance: float = _f(0.02, gt=0.0, doc="stop when max overlap / radius is below this [-]")
-    friction_factor: float = _f(0.0, min=0.0, max=1.0, doc="friction multiplier while expanding (PFC: 0)")
+    # Preparation friction (Thornton's method: the higher, the looser the packing);
+    # the Table 1 values of [contact] return at the end of the stage.
+    fric_prep: float = _f(0.0, min=0.0, doc="ball-ball friction coefficient while expanding [-] (PFC: 0)")
+    rr_fric_prep: float = _f(0.0, min=0.0, doc="ball-ball rolling resistance coefficient while expanding [-]")
+    cap_fric_prep: float = _f(0.0, min=0.0, doc="ball-facet (cap) friction coefficient while expanding [-]")
+    ring_fric_prep: float = _f(0.0, min=0.0, doc="ball-pebble (ring) friction coefficient while expanding [-]")
+    # Closed loop (Yade's friction decrease): after the expansion, multiply every
+    # preparation friction by friction_step_factor and cycle to equilibrium,
+    # until the porosity in porosity_region is within porosity_tolerance of the target.
+    target_porosity: float = _f(0.0, min=0.0, lt=1.0, doc="porosity to reach after expansion [-]; 0 = no loop")
+    porosity_region: str = _f("mould", choices=("mould", "spheres"),
+                              doc="where target_porosity is measured: between the caps in the whole mould, or "
+                                  "the mean of the five measurement spheres")
+    porosity_tolerance: float = _f(0.005, gt=0.0, lt=1.0, doc="accepted |porosity - target_porosity| [-]")
+    friction_step_factor: float = _f(0.5, gt=0.0, lt=1.0, doc="preparation frictions multiply by this per step [-]")
+    friction_steps: int = _f(12, min=0, doc="most friction decreases before the loop fails")
+    equilibrium_ratio: float = _f(0.01, gt=0.0, doc="unbalanced-force ratio that ends the cycling at one "
+                                                    "friction [-]")
+    check_every: int = _f(200, gt=0, doc="steps between equilibrium checks of the loop")
     stress: float = _f(5.0e3, gt=0.0, doc="top-cap servo stress while expanding [Pa]")
     stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
                                            "on its best within this many steps; 0 = never")
     max_steps: int = _f(200000, gt=0, doc="step budget")
     record_every: int = _f(1000, gt=0)
 
+    # Keys that were replaced: a config still giving one gets this message (a migration, not "unknown key").
+    REMOVED_KEYS = {"friction_factor": "replaced by fric_prep, rr_fric_prep, cap_fric_prep and ring_fric_prep "
+                                       "(friction coefficients while expanding, not a factor on Table 1): "
+                                       "friction_factor = f is fric_prep = f x contact.ball_ball.fric, "
+                                       "rr_fric_prep = f x contact.ball_ball.rr_fric, cap_fric_prep = f x "
+                                       "contact.ball_facet.fric, ring_fric_prep = f x contact.ball_pebble.fric"}
+
 
 @dataclass(frozen=True, kw_only=True)
 class SettleStage:
-    """Gravity on, until the mean unbalanced-force ratio falls below `ratio`."""
+    """Gravity on, until the mean unbalanced-force ratio falls below `ratio`; the top cap keeps a small
+    servo stress, so that no loose layer forms under it."""
 
     kind: str = _f("settle", choices=("settle",))
     name: str = _f("")
+    stress: float = _f(5.0e3, min=0.0, doc="top-cap servo stress while settling [Pa] (the generate stage's "
+                                           "servo); 0 holds the cap where generation left it")
     ratio: float = _f(1.0e-2, gt=0.0, doc="mean unbalanced force / mean contact force [-]")
     check_every: int = _f(200, gt=0)
     stall_steps: int = _f(20000, min=0, doc="fail early when the stop measure has not improved by 5 % "
@@ -384,8 +412,11 @@ def build(cls: type, raw: Any, path: str, problems: list[str], base: Any = None)
         return None
     hints = typing.get_type_hints(cls)
     known = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    removed = getattr(cls, "REMOVED_KEYS", {})
     for key in raw:
-        if key not in known:
+        if key in removed:
+            problems.append(f"{_join(path, key)}: {removed[key]}")
+        elif key not in known:
             problems.append(f"{_join(path, key)}: unknown key (known: {', '.join(known)})")
     before = len(problems)
     values: dict[str, Any] = {}

@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from . import boundaries, laws
-from .model import BALL_FACET
+from .model import BALL_BALL, BALL_FACET, BALL_PEBBLE
 from .simulation import Simulation
 from .specimen import CAP_BOTTOM, CAP_TOP
 
@@ -338,37 +338,93 @@ def max_overlap_ratio(sim: Simulation) -> float:
     return float(np.max(overlap / np.minimum(radius[rows], radius[partner])))
 
 
-class GenerateStage(Stage):
-    """Radius expansion in `increments` steps to the sampled radii, then relax overlaps."""
+def preparation_params(table1: np.ndarray, cfg) -> np.ndarray:
+    """The family table while expanding: Table 1 with the preparation frictions of the generate stage's
+    config (ball-ball friction and rolling resistance, cap friction, ring friction; caps and rings
+    without rolling resistance)."""
+    params = np.array(table1, np.float64)
+    params[BALL_BALL, laws.FRIC] = cfg.fric_prep
+    params[BALL_BALL, laws.RR_FRIC] = cfg.rr_fric_prep
+    params[BALL_FACET, laws.FRIC] = cfg.cap_fric_prep
+    params[BALL_FACET, laws.RR_FRIC] = 0.0
+    params[BALL_PEBBLE, laws.FRIC] = cfg.ring_fric_prep
+    params[BALL_PEBBLE, laws.RR_FRIC] = 0.0
+    return params
 
-    PROGRESS = ("factor", "working_params", "servo", "done_increments", "last_increment", "overlap")
+
+def specimen_porosity(run: Run, region: str) -> float:
+    """Porosity [-] of the specimen now: ``mould``, between the caps over the whole cross-section
+    (ball volumes cut by the cap planes, ball-ball overlaps taken off); ``spheres``, the mean of the
+    five measurement spheres (the /series porosity)."""
+    from . import layers, measure, observe
+
+    snap = observe.read_snapshot(run.sim)
+    bottom, top = snap.facet_point[CAP_BOTTOM], snap.facet_point[CAP_TOP]
+    if region == "spheres":
+        m = observe.measure_specimen(snap, None, area=run.specimen.area, specimen_radius=run.specimen.radius,
+                                     cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP, bottom_start=bottom,
+                                     height_reference=None, direction_rad=0.0, signed=True)
+        return float(m.values["porosity"])
+    distance = np.linalg.norm(snap.position[snap.contact_j] - snap.position[snap.contact_i], axis=1)
+    lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
+    return float(layers.layer_porosity(snap.position, snap.radius, bottom[2], top[2], run.specimen.area, layers=1,
+                                       contact_point=snap.contact_point, contact_overlap_volume=lens)[0])
+
+
+# Generate stage phases: expanding (increments, then relaxing overlaps), the friction loop, done.
+EXPAND, LOOP, DONE = 0, 1, 2
+
+
+class GenerateStage(Stage):
+    """Radius expansion in `increments` steps to the sampled radii at the preparation frictions, then
+    relax overlaps; optionally the friction loop to `target_porosity`; Table 1 restored at the end."""
+
+    PROGRESS = ("factor", "working_params", "prep_params", "servo", "done_increments", "last_increment", "overlap",
+                "phase", "friction_step", "loop_start", "porosity", "ratio")
 
     def setup(self, run: Run) -> None:
         super().setup(run)
         run.sim.control.gravity = (0.0, 0.0, 0.0)
         run.sim.control.rings_free = False
         self.factor = (1.0 / run.specimen.initial_scale) ** (1.0 / self.config.increments)
-        # Frictionless expansion (PFC4 practice): friction would jam the packing
-        # far looser than the target porosity; working values return at the end.
+        # Expansion at the preparation frictions (PFC4 practice: 0; Thornton: a
+        # higher friction jams the packing looser); Table 1 returns at the end.
         self.working_params = run.sim.control.family_params
-        params = self.working_params.copy()
-        params[:, laws.FRIC] *= self.config.friction_factor
-        params[:, laws.RR_FRIC] *= self.config.friction_factor
-        run.sim.set_friction(params)
+        self.prep_params = preparation_params(self.working_params, self.config)
+        run.sim.set_friction(self.prep_params)
         # The top cap holds a small stress instead of a fixed mould height, so
         # the locked-in overlaps of a jammed expansion can relax.
         self.servo = Servo(run.config.servo)
         self.done_increments = 0
         self.last_increment = run.sim.state.step
         self.overlap = math.inf
+        self.phase = EXPAND
+        self.friction_step = 0
+        self.loop_start = 0
+        self.porosity = math.nan
+        self.ratio = math.inf
+        self.failure: str | None = None
+
+    def load_progress(self, run: Run, progress: dict) -> None:
+        super().load_progress(run, progress)
+        self.phase, self.friction_step, self.loop_start = int(self.phase), int(self.friction_step), \
+            int(self.loop_start)
+        self.failure = None
 
     def steps_until_update(self, run: Run) -> int:
-        to_increment = self.config.cycles - (run.sim.state.step - self.last_increment)
         every = run.config.servo.every
-        return max(1, min(to_increment, every - self.taken(run) % every))
+        to_servo = every - self.taken(run) % every
+        if self.phase == LOOP:
+            check = self.config.check_every
+            return max(1, min(to_servo, check - (run.sim.state.step - self.loop_start) % check))
+        to_increment = self.config.cycles - (run.sim.state.step - self.last_increment)
+        return max(1, min(to_increment, to_servo))
 
     def update(self, run: Run) -> None:
         self.servo.update(run, self.config.stress)
+        if self.phase == LOOP:
+            self._loop(run)
+            return
         if run.sim.state.step - self.last_increment < self.config.cycles:
             return
         if self.done_increments < self.config.increments:
@@ -376,55 +432,132 @@ class GenerateStage(Stage):
             self.done_increments += 1
             self.last_increment = run.sim.state.step
             self.improved(run, "increments_left", self.config.increments - self.done_increments + 0.5)
-        else:
-            self.overlap = max_overlap_ratio(run.sim)
-            self.last_increment = run.sim.state.step - self.config.cycles // 2
-            self.improved(run, "overlap", self.overlap)
+            return
+        self.overlap = max_overlap_ratio(run.sim)
+        self.last_increment = run.sim.state.step - self.config.cycles // 2
+        self.improved(run, "overlap", self.overlap)
+        if self.overlap < self.config.overlap_tolerance:
+            if self.config.target_porosity:
+                self.phase = LOOP
+                self.loop_start = run.sim.state.step
+            else:
+                self.phase = DONE
+
+    def _loop(self, run: Run) -> None:
+        """At one preparation friction: cycle until the unbalanced ratio is below equilibrium_ratio;
+        then measure the porosity and either stop or lower every preparation friction by the factor."""
+        cfg = self.config
+        if (run.sim.state.step - self.loop_start) % cfg.check_every:
+            return
+        self.ratio = run.sim.unbalanced_force_ratio()
+        self.improved(run, "unbalanced_ratio", self.ratio)
+        if self.ratio >= cfg.equilibrium_ratio:
+            return
+        self.porosity = specimen_porosity(run, cfg.porosity_region)
+        target, tolerance = cfg.target_porosity, cfg.porosity_tolerance
+        if abs(self.porosity - target) <= tolerance and max_overlap_ratio(run.sim) < cfg.overlap_tolerance:
+            self.phase = DONE
+        elif self.porosity < target - tolerance:
+            advice = ("raise fric_prep (the preparation friction): it packs denser than the target"
+                      if self.friction_step == 0 else
+                      "take a friction_step_factor closer to 1: the last step overshot the target")
+            self.failure = self._unreached(f"went below it; {advice}")
+        elif self.porosity > target + tolerance and self.friction_step >= cfg.friction_steps:
+            self.failure = self._unreached(f"still above it after {self.friction_step} friction steps "
+                                           f"(friction_steps); lower fric_prep or the target, or allow more steps")
+        elif self.porosity > target + tolerance:
+            self.friction_step += 1
+            self.prep_params[:, laws.FRIC] *= cfg.friction_step_factor
+            self.prep_params[:, laws.RR_FRIC] *= cfg.friction_step_factor
+            run.sim.set_friction(self.prep_params)
+            self.loop_start = run.sim.state.step
+            self.ratio = math.inf
+            self.best.pop("unbalanced_ratio", None)  # a new friction: a new equilibrium to reach
+            self.improved(run, "friction_steps_left", cfg.friction_steps - self.friction_step + 0.5)
+
+    def _unreached(self, how: str) -> str:
+        cfg = self.config
+        return (f"target porosity {cfg.target_porosity:g} (+- {cfg.porosity_tolerance:g}) in the "
+                f"{cfg.porosity_region} not reached: porosity {self.porosity:.4f} {how}; ball-ball preparation "
+                f"friction now {self.prep_params[BALL_BALL, laws.FRIC]:.3g}")
+
+    def stalled(self, run: Run) -> str | None:
+        return self.failure or super().stalled(run)
 
     def done(self, run: Run) -> bool:
-        return self.done_increments == self.config.increments and self.overlap < self.config.overlap_tolerance
+        return self.phase == DONE
 
     def finish(self, run: Run) -> None:
         run.sim.set_friction(self.working_params)
         run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
 
     def stop_condition(self) -> str:
-        return (f"stops after {self.config.increments} increments with max overlap / radius below "
-                f"{self.config.overlap_tolerance:g}")
+        cfg = self.config
+        text = (f"stops after {cfg.increments} increments with max overlap / radius below "
+                f"{cfg.overlap_tolerance:g}")
+        if cfg.target_porosity:
+            text += (f", then at a porosity within {cfg.porosity_tolerance:g} of {cfg.target_porosity:g} in the "
+                     f"{cfg.porosity_region} (friction steps of x{cfg.friction_step_factor:g}, at most "
+                     f"{cfg.friction_steps})")
+        return text
 
     def progress(self, run: Run) -> str:
-        return (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
+        text = (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
                 f"top cap {self.servo.stress / 1e3:.1f} kPa (servo target {self.config.stress / 1e3:.1f} kPa)")
+        if self.phase != EXPAND and self.config.target_porosity:
+            text += (f", friction step {self.friction_step} (ball-ball {self.prep_params[BALL_BALL, laws.FRIC]:.3g}), "
+                     f"unbalanced ratio {self.ratio:.3g}, porosity {self.porosity:.4f} "
+                     f"(target {self.config.target_porosity:g})")
+        return text
 
 
 class SettleStage(Stage):
-    """Gravity on; done when the mean unbalanced-force ratio is below `ratio`."""
+    """Gravity on; done when the mean unbalanced-force ratio is below `ratio`. The top cap keeps the
+    stage's servo stress throughout (0: held still), so it stays on the specimen as it settles."""
 
-    PROGRESS = ("ratio",)
+    PROGRESS = ("ratio", "servo", "min_stress")
 
     def setup(self, run: Run) -> None:
         super().setup(run)
         run.sim.control.gravity = tuple(float(g) for g in run.sim.model.gravity)
         run.sim.control.rings_free = False
+        run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
         self.ratio = math.inf
+        self.servo = Servo(run.config.servo)
+        self.min_stress = math.inf  # the least top-cap stress seen at a servo update [Pa]
 
     def steps_until_update(self, run: Run) -> int:
+        taken = self.taken(run)
         every = self.config.check_every
-        return every - self.taken(run) % every
+        servo = run.config.servo.every
+        return min(every - taken % every, servo - taken % servo)
 
     def update(self, run: Run) -> None:
-        if self.taken(run) % self.config.check_every == 0:
+        taken = self.taken(run)
+        if taken % run.config.servo.every == 0:
+            if self.config.stress > 0.0:
+                self.servo.update(run, self.config.stress)
+            else:
+                self.servo.stress, self.servo.height, _ = cap_state(run)
+            self.min_stress = min(self.min_stress, self.servo.stress)
+        if taken % self.config.check_every == 0:
             self.ratio = run.sim.unbalanced_force_ratio()
             self.improved(run, "unbalanced_ratio", self.ratio)
 
     def done(self, run: Run) -> bool:
         return self.ratio < self.config.ratio
 
+    def finish(self, run: Run) -> None:
+        run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+
     def stop_condition(self) -> str:
         return f"stops when the unbalanced ratio is below {self.config.ratio:g}"
 
     def progress(self, run: Run) -> str:
-        return f"unbalanced ratio {self.ratio:.3g}"
+        cap = f"top cap {self.servo.stress / 1e3:.2f} kPa"
+        if self.config.stress > 0.0:
+            cap += f" (servo target {self.config.stress / 1e3:g} kPa)"
+        return f"unbalanced ratio {self.ratio:.3g}, {cap}"
 
 
 class ConsolidateStage(Stage):

@@ -119,6 +119,19 @@ def test_servo_reaches_and_holds_target(small_run):
         assert abs(row["cap_stress"] - target) <= 0.02 * target, row
 
 
+def test_the_top_cap_stays_on_the_specimen_through_settling(small_run):
+    run, log, cfg = small_run
+    settle = run.stages[1]
+    target = cfg.stages[1].stress
+    assert target > 0  # the default: the generate stage's small servo stress
+    # The least top-cap stress over every servo update of the stage (every 2 steps here):
+    # the cap never lost its load, and the servo held it near the target.
+    assert settle.min_stress > 0.5 * target
+    settled = [r["cap_stress"] for r in log.rows if r["stage"] == "settle"]
+    assert settled and min(settled) > 0.5 * target
+    assert abs(settled[-1] - target) < 0.2 * target
+
+
 def test_rings_stay_in_band_and_do_not_drift_without_shear(small_run):
     run, log, _ = small_run
     rings = run.specimen.rings
