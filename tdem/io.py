@@ -32,6 +32,8 @@ UNITS: dict[str, str] = {
     "coordination_number": "1", "psi_deg": "deg", "xi_deg": "deg", "measure_stress": "Pa",
     "sigma_1": "Pa", "sigma_2": "Pa", "sigma_3": "Pa", "xi_boundary_deg": "deg",
     "force_orientation_deg": "deg",
+    "layer_displacement": "m", "layer_porosity": "1", "shear_stress_top": "Pa", "shear_stress_bottom": "Pa",
+    "slip_top": "1", "slip_bottom": "1", "uniformity": "1",
     # /snapshots/<step> and /trajectory
     "position": "m", "radius": "m", "velocity": "m/s", "angular_velocity": "rad/s", "displacement": "m",
     "ring_position": "m", "contact_pairs": "1", "contact_force": "N", "contact_normal": "1",

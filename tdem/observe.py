@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import analysis, measure
+from . import analysis, layers, measure
 from .simulation import Simulation
 
 
@@ -112,14 +112,19 @@ class SpecimenMeasurement:
 
     values: dict[str, float]
     measure_stress: np.ndarray  # (5, 3, 3) compression positive [Pa]
+    # layer_displacement (10, 2) [m], layer_porosity (10,) [-] (tdem.layers)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, specimen_radius: float,
                      cap_bottom: int, cap_top: int, bottom_start: np.ndarray, height_reference: float | None,
-                     direction_rad: float, signed: bool) -> SpecimenMeasurement:
-    """Cap stresses, strains and measurement-sphere quantities of one snapshot.
+                     direction_rad: float, signed: bool, shear_start_position: np.ndarray | None = None,
+                     top_start: np.ndarray | None = None) -> SpecimenMeasurement:
+    """Cap stresses, strains, measurement-sphere quantities and layer diagnostics of one snapshot.
 
     bottom_start: (3,) bottom-cap point when shear began (zero before shear);
+    shear_start_position: (N, 3) ball centres when shear began, None before shear (the layer
+    displacements, slips and uniformity are then NaN); top_start: (3,) top-cap point then;
     height_reference: H0 at the end of consolidation, or None before it;
     signed: shear strain/stress projected on the shear direction (monotonic,
     cyclic) rather than their magnitude (bidirectional paths).
@@ -129,12 +134,27 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
     height = float(top[2] - bottom[2])
     displacement = (bottom - bottom_start)[:2]
     tau = -snap.facet_load[cap_bottom][:2] / area  # the soil resists the cap's drag
+    tau_top = snap.facet_load[cap_top][:2] / area  # ... and drags the top cap along
     vertical = float(snap.facet_load[cap_top][2] / area)
     direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
     if signed:
         gamma, shear = float(displacement @ direction / height), float(tau @ direction)
+        shear_top = float(tau_top @ direction)
     else:
         gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
+        shear_top = float(np.linalg.norm(tau_top))
+
+    # Uniformity (issue 8, item 4): ten layers of equal height between the caps.
+    distance = np.linalg.norm(snap.position[snap.contact_j] - snap.position[snap.contact_i], axis=1)
+    lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
+    layer_porosity = layers.layer_porosity(snap.position, snap.radius, bottom[2], top[2], area,
+                                           contact_point=snap.contact_point, contact_overlap_volume=lens)
+    profile = None
+    if shear_start_position is not None and len(shear_start_position) == len(snap.position):
+        top_moved = top - (top_start if top_start is not None else top)
+        profile = layers.displacement_profile(snap.position, snap.radius, snap.position - shear_start_position,
+                                              bottom[2], top[2], bottom - bottom_start, top_moved)
+    nan = float("nan")
 
     sphere_radius = measure.measurement_sphere_radius(height)
     centres = measure.five_sphere_centers(specimen_radius, height, z_bottom=float(bottom[2]))
@@ -176,5 +196,11 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
         "sigma_1": float(principal[0]), "sigma_2": float(principal[1]), "sigma_3": float(principal[2]),
         "xi_boundary_deg": xi_boundary,
         "force_orientation_deg": analysis.rose_principal_deg(rose),
+        # Issue 8, item 4: each cap's shear stress, the slip at each cap, uniformity (tdem.layers).
+        "shear_stress_top": shear_top, "shear_stress_bottom": shear,
+        "slip_bottom": profile.slip_bottom if profile else nan, "slip_top": profile.slip_top if profile else nan,
+        "uniformity": profile.uniformity if profile else nan,
     }
-    return SpecimenMeasurement(values=values, measure_stress=stress)
+    arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
+              "layer_porosity": layer_porosity}
+    return SpecimenMeasurement(values=values, measure_stress=stress, arrays=arrays)

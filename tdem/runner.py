@@ -117,6 +117,9 @@ def checkpoint_arrays(run, kind: str, *, stage_started: bool, next_stage: int, w
     """(arrays, meta) of the whole run now."""
     arrays = {f"sim/{k}": v for k, v in run.sim.export_arrays().items()}
     arrays["run/shear_start"] = np.asarray(run.shear_start, np.float64)
+    arrays["run/shear_start_top"] = np.asarray(run.shear_start_top, np.float64)
+    if run.shear_start_position is not None:
+        arrays["run/shear_start_position"] = np.asarray(run.shear_start_position, np.float64)
     arrays["run/stage_seconds"] = np.asarray(run.stage_seconds, np.float64)
     arrays["run/stage_steps"] = np.asarray(run.stage_steps, np.int64)
     if run.stage_start_position is not None:
@@ -272,6 +275,8 @@ def restore_run(run, arrays: dict[str, np.ndarray], meta: dict) -> dict:
     for name, value in meta["run"].items():
         setattr(run, name, value)
     run.shear_start = np.array(arrays["run/shear_start"], np.float64)
+    run.shear_start_top = np.array(arrays.get("run/shear_start_top", np.zeros(3)), np.float64)
+    run.shear_start_position = arrays.get("run/shear_start_position")
     run.stage_seconds = [float(v) for v in arrays["run/stage_seconds"]]
     run.stage_steps = [int(v) for v in arrays["run/stage_steps"]]
     run.stage_start_position = arrays.get("run/stage_start_position")

@@ -44,7 +44,8 @@ class Recorder:
                 self.snapshot, self.previous, area=run.specimen.area, specimen_radius=run.specimen.radius,
                 cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP,
                 bottom_start=run.shear_start, height_reference=run.height_reference,
-                direction_rad=run.shear_direction, signed=run.shear_signed)
+                direction_rad=run.shear_direction, signed=run.shear_signed,
+                shear_start_position=run.shear_start_position, top_start=run.shear_start_top)
 
 
     def save(self) -> dict[str, np.ndarray]:
@@ -87,6 +88,7 @@ class SeriesSink:
         row = dict(m.values)
         row["stage"] = stage_index
         row["measure_stress"] = m.measure_stress
+        row.update(getattr(m, "arrays", {}))  # layer diagnostics (a bare measurement may have none)
         self.writer.append_series(row)
         step = run.sim.state.step
         # Records fall on stage-relative multiples of record_every, so test for a

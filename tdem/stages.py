@@ -42,7 +42,8 @@ class Run:
 
     vertical_target [Pa]: the last consolidation target (drained shear keeps it);
     height_reference [m]: H0 at the end of consolidation; shear_start: (3,) bottom-cap
-    point when shear began; shear_direction [rad]; shear_signed: project on it.
+    point when shear began; shear_start_top: (3,) top-cap point then; shear_start_position:
+    (B, 3) ball centres then (None before shear; the layer profile is measured from them); shear_direction [rad]; shear_signed: project on it.
     """
 
     sim: Simulation
@@ -53,6 +54,8 @@ class Run:
     vertical_target: float = 0.0
     height_reference: float | None = None
     shear_start: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shear_start_top: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shear_start_position: np.ndarray | None = None
     shear_direction: float = 0.0
     shear_signed: bool = True
     stage_index: int = 0
@@ -642,7 +645,10 @@ class ShearStage(Stage):
             run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
         if run.height_reference is None:
             run.height_reference = self.servo.height
-        run.shear_start = run.sim.state.facet_point.to_numpy()[CAP_BOTTOM].copy()
+        caps = run.sim.state.facet_point.to_numpy()
+        run.shear_start = caps[CAP_BOTTOM].copy()
+        run.shear_start_top = caps[CAP_TOP].copy()
+        run.shear_start_position = run.sim.state.position.to_numpy()[: run.sim.model.ball_count].copy()
         run.shear_direction = math.radians(cfg.direction_deg)
         run.shear_signed = cfg.path in ("monotonic", "cyclic")
         self.along = np.array([math.cos(run.shear_direction), math.sin(run.shear_direction), 0.0])

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from tdem import config, grading, observe, specimen, stages
+from tdem import config, grading, layers, observe, specimen, stages
 from tdem.specimen import CAP_BOTTOM, CAP_TOP
 
 SMALL = """
@@ -232,6 +232,36 @@ def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
         consolidated = np.flatnonzero(stage == 2)[-1]
         assert 60.0 < series["force_orientation_deg"][consolidated] < 120.0
         assert np.isfinite(series["xi_boundary_deg"][shear]).all()
+        # Uniformity diagnostics (issue 8, item 4), at every record.
+        rows = len(series["step"])
+        assert series["layer_displacement"].shape == (rows, 10, 2)
+        assert series["layer_porosity"].shape == (rows, 10)
+        units = {"layer_displacement": "m", "layer_porosity": "1", "shear_stress_top": "Pa",
+                 "shear_stress_bottom": "Pa", "slip_top": "1", "slip_bottom": "1", "uniformity": "1"}
+        assert {n: series[n].attrs["units"] for n in units} == units
+        assert np.isnan(series["layer_displacement"][~shear]).all() and np.isnan(series["uniformity"][~shear]).all()
+        assert np.isfinite(series["layer_displacement"][shear]).all() and np.isfinite(series["uniformity"][shear]).all()
+        assert np.isfinite(series["layer_porosity"][:]).all()
+        np.testing.assert_array_equal(series["shear_stress_bottom"][:], series["shear_stress"][:])
+        last = int(series["step"][-1])
+        # The caps share the shear load with the rings: the top cap carries some, in the shear direction.
+        assert 0.0 < series["shear_stress_top"][-1]
+        # The last record's profile is that of the snapshots at the start and the end of shear.
+        start = f["snapshots"][str(int(series["step"][np.flatnonzero(stage == 2)[-1]]))]
+        end = f["snapshots"][str(last)]
+        bottom_start = start.attrs["cap_bottom_position"]
+        profile = layers.displacement_profile(end["position"][()], end["radius"][()],
+                                              end["position"][()] - start["position"][()],
+                                              end.attrs["cap_bottom_position"][2], end.attrs["cap_top_z"],
+                                              end.attrs["cap_bottom_position"] - bottom_start, np.zeros(3))
+        np.testing.assert_allclose(series["layer_displacement"][-1], profile.displacement, rtol=1e-12)
+        assert series["uniformity"][-1] == pytest.approx(profile.uniformity, rel=1e-12)
+        assert series["uniformity"][-1] >= 1.0 and series["slip_bottom"][-1] >= 0.0
+        # The layer porosities are those of equal slices of the whole specimen.
+        height = series["height"][-1]
+        solid = 4 / 3 * math.pi * np.sum(end["radius"][()] ** 3)
+        whole = 1 - solid / (math.pi * 0.012**2 * height)
+        assert abs(series["layer_porosity"][-1].mean() - whole) < 0.01
 
 
 def test_smooth_rings_confine_and_consolidate():
