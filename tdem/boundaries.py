@@ -31,8 +31,9 @@ import taichi as ti
 
 from . import laws
 from .laws import BALL_FACET, BALL_PEBBLE
-from .storage import F1, F2, I2, RADIUS, REF, V1, V2, V3, View, X, scalars, vectors
+from .storage import F1, F2, I1, I2, I3, RADIUS, REF, V1, V2, V3, View, X, scalars, vectors
 from .storage import V as VEL
+from .neighbors import ACTIVE as SLOT_ACTIVE
 from .neighbors import FORCE as SLOT_FORCE
 
 vec3 = ti.math.vec3
@@ -380,6 +381,71 @@ class SmoothRings(Rings):
 RING_KINDS = (NoRings, PebbleRings, SmoothRings)
 
 
+class CapGrips:
+    """Glued balls and ridge pebbles (tdem.grips): kinematic particles of the neighbour list fixed to a cap.
+
+    Like ring pebbles they are particles after the balls (indices grip_start ..
+    grip_start + G - 1, after the ring pebbles), met through the listed
+    contacts, here with the ball_facet family; they are never integrated: each
+    step puts them at their cap's point plus their offset with the cap's
+    velocity (plus the control's grip_shift of the cap: while the generate stage holds a
+    cap's plane in front of its grips, so that no ball is caught between grips as it grows,
+    the plane sits `thickness` into the specimen and the shift keeps the grips where they
+    will be). ``load`` (F, 2) vec3: [0] the force of the balls on each facet's
+    grips [N] (summed through the reverse list, deterministic), [1] x: the
+    summed r_min^2 / (r1 + r2) of its active grip contacts [m] (pi E times it
+    is their normal stiffness, for the servo), y: how many there are. A model
+    without grips keeps one-entry arrays and a count of 0.
+    """
+
+    name = "grips"
+
+    def __init__(self, model):
+        self.load = vectors(max(model.facet_count, 1), 2)
+
+    def views(self) -> dict:
+        return {"grip_load": View(self.load)}
+
+    @staticmethod
+    @ti.func
+    def advance(pv: V2, ps: F2, sv: V3, si: I3, rev: I2, fg: V2, facet_velocity: V1, grip_shift: V1,
+                grip_offset: V1, grip_cap: I1, load: V2, motion: F1, grip_start: ti.i32, grip_count: ti.i32,
+                facet_count: ti.i32):
+        width = sv.shape[1]
+        max_displacement_sq = 0.0
+        max_speed_sq = 0.0
+        for g in range(grip_count):
+            q = grip_start + g
+            f = grip_cap[g]
+            x = fg[f, POINT] + grip_shift[f] + grip_offset[g]
+            pv[X, q] = x
+            pv[VEL, q] = facet_velocity[f]
+            ti.atomic_max(max_displacement_sq, (x - pv[REF, q]).norm_sqr())
+            ti.atomic_max(max_speed_sq, facet_velocity[f].norm_sqr())
+        motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
+        motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
+        for f in range(facet_count):  # a few facets: one thread each, its grips in index order
+            force = vec3(0.0)
+            stiffness = 0.0
+            contacts = 0.0
+            for g in range(grip_count):
+                if grip_cap[g] == f:
+                    q = grip_start + g
+                    rq = ps[RADIUS, q]
+                    for k in range(rev[q, 0]):
+                        flat = rev[q, 1 + k]
+                        i = flat // width
+                        slot = flat % width
+                        force += sv[i, slot, SLOT_FORCE]
+                        if si[i, slot, SLOT_ACTIVE] == 1:
+                            ri = ps[RADIUS, i]
+                            r_min = ti.min(ri, rq)
+                            stiffness += r_min * r_min / (ri + rq)
+                            contacts += 1.0
+            load[f, 0] = force
+            load[f, 1] = vec3(stiffness, contacts, 0.0)
+
+
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,
                    interval_steps: int, dt: float, max_velocity: float) -> float:
     """Top-cap z velocity [m/s] (negative moves down, loading the specimen)."""
@@ -391,9 +457,9 @@ def servo_velocity(target_stress: float, stress: float, area: float, stiffness: 
 
 
 def boundaries_for(model, facet_points: np.ndarray) -> tuple:
-    """The boundaries of a model, in the order the stepper visits them: planes, then the ring slot."""
+    """The boundaries of a model, in the order the stepper visits them: planes, the ring slot, cap grips."""
     if model.rings is None:
         rings = NoRings(model)
     else:
         rings = (SmoothRings if model.rings.smooth else PebbleRings)(model)
-    return Planes(model, facet_points), rings
+    return Planes(model, facet_points), rings, CapGrips(model)

@@ -256,6 +256,26 @@ class RingConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class CapConfig:
+    """The faces of both caps (the apparatus' caps have ring-shaped upheavals that grip the sand).
+
+    flat: planes only (the paper's model: the grip is in the ball_facet friction);
+    glued: a layer of balls sampled from the grading, fixed to each cap face at a stated
+    coverage, moving with the cap; ridges: concentric rows of pebbles on each face. Balls
+    meet glued balls and ridge pebbles with the ball_facet family of Table 1, as they meet
+    the plane between them.
+    """
+
+    kind: str = _f("flat", choices=("flat", "glued", "ridges"))
+    coverage: float = _f(0.3, gt=0.0, max=0.5, doc="glued: share of each cap face the glued balls cover "
+                                                   "(projected discs; random placement jams near 0.55) [-]")
+    ridge_height: float = _f(1.0e-3, gt=0.0, doc="ridges: height of a ridge above the face [m] (pebble radius "
+                                                 "= half of it)")
+    ridge_spacing: float = _f(5.0e-3, gt=0.0, doc="ridges: radial distance between neighbouring ridges, the "
+                                                  "first at this radius [m]")
+
+
+@dataclass(frozen=True, kw_only=True)
 class ServoConfig:
     """Top-cap servo (PFC wall servo: v = G (sigma_target - sigma), G = gain A / (K dt))."""
 
@@ -310,6 +330,7 @@ class Config:
     viz: VizConfig = field(default_factory=VizConfig)
     specimen: SpecimenConfig | None = None
     ring: RingConfig = field(default_factory=RingConfig)
+    caps: CapConfig = field(default_factory=CapConfig)
     servo: ServoConfig = field(default_factory=ServoConfig)
     balls: tuple[BallConfig, ...] = ()
     facets: tuple[FacetConfig, ...] = ()
@@ -480,6 +501,21 @@ def _check_whole(config: Config, problems: list[str]) -> None:
         if ring.pebble_radius and ring.pebble_radius < 0.5 * ring.height:
             problems.append("ring.pebble_radius: must be >= half the ring height, or rows leave gaps")
         pebble_radius = ring.pebble_radius or 0.5 * ring.height
+        caps, spec = config.caps, config.specimen
+        if caps.kind == "ridges":
+            if 2.0 * caps.ridge_height > 0.5 * spec.mould_height:
+                problems.append(f"caps.ridge_height: {caps.ridge_height:g} m on both caps takes more than half "
+                                f"the {spec.mould_height:g} m mould")
+            if caps.ridge_spacing + caps.ridge_height > 0.5 * spec.diameter:
+                problems.append(f"caps.ridge_spacing: {caps.ridge_spacing:g} m leaves no ridge inside the "
+                                f"{spec.diameter:g} m specimen")
+            elif caps.ridge_spacing < caps.ridge_height:
+                problems.append(f"caps.ridge_spacing: must be at least the ridge height ({caps.ridge_height:g} m) "
+                                f"so that ridges do not merge, got {caps.ridge_spacing:g}")
+        if caps.kind == "glued" and spec.grading.sieve_size and \
+                3.0 * spec.grading.scale * max(spec.grading.sieve_size) > spec.mould_height:
+            problems.append("caps.kind: glued balls as large as the grading's on both caps leave less than one of "
+                            f"them between the caps of the {spec.mould_height:g} m mould")
         if ring.pebble_spacing > 2.0 * pebble_radius:
             problems.append(f"ring.pebble_spacing: must be <= 2 x pebble radius ({2 * pebble_radius:g} m) "
                             f"so neighbouring pebbles touch, got {ring.pebble_spacing:g}")

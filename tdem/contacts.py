@@ -1,4 +1,4 @@
-"""Listed contacts: ball i against its half-list partners (balls and pebbles).
+"""Listed contacts: ball i against its half-list partners (balls, ring pebbles and cap grips).
 
 For each ball i the step kernel evaluates the law for its listed partners
 q > i, stores the force and moment on each partner in the slot (gathered
@@ -14,7 +14,7 @@ import taichi as ti
 from . import laws
 from .storage import F2, I1, I3, MASS, RADIUS, V2, V3, W, X
 from .storage import V as VEL
-from .laws import BALL_BALL, BALL_PEBBLE
+from .laws import BALL_BALL, BALL_FACET, BALL_PEBBLE
 from .neighbors import ACTIVE, FORCE, PARTNER, ROLL, SHEAR, TORQUE
 
 vec3 = ti.math.vec3
@@ -22,7 +22,7 @@ vec3 = ti.math.vec3
 
 @ti.func
 def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I1, sv: V3, si: I3,
-                    ball_count: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
+                    ball_count: ti.i32, grip_start: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
                     force: ti.template(), torque: ti.template()):
     """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i."""
     for k in range(count[i]):
@@ -45,7 +45,9 @@ def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I
             wj = pv[W, j]
             rel_velocity = pv[VEL, j] + wj.cross(arm_j) - vi - wi.cross(arm_i)
             family = BALL_BALL
-            if j >= ball_count:
+            if j >= grip_start:
+                family = BALL_FACET  # glued balls and ridge pebbles are part of a cap
+            elif j >= ball_count:
                 family = BALL_PEBBLE
             r = laws.ContactResult(force=vec3(0.0), moment=vec3(0.0), shear_spring=vec3(0.0),
                                    roll_moment=vec3(0.0), normal_spring=0.0, sliding=0)
@@ -54,7 +56,7 @@ def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I
                                   overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[i, k, SHEAR],
                                   sv[i, k, ROLL], was_active, dt)
             else:
-                for f in ti.static((BALL_BALL, BALL_PEBBLE)):
+                for f in ti.static((BALL_BALL, BALL_PEBBLE, BALL_FACET)):
                     if family == f:
                         r = laws.evaluate(ti.static(laws.family_laws(law_key)[f]), params, f, ri, rj, mi, ps[MASS, j],
                                           overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[i, k, SHEAR],

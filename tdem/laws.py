@@ -219,9 +219,10 @@ def family_laws(key: str) -> tuple:
 
 
 def one_listed_law(key: str) -> bool:
-    """True when ball_ball and ball_pebble use the same law (one inlined copy serves both)."""
+    """True when the families a listed contact can be (ball_ball, ball_pebble, and ball_facet for
+    cap grips) use the same law (one inlined copy serves them all)."""
     names = key.split(",")
-    return names[BALL_BALL] == names[BALL_PEBBLE]
+    return names[BALL_BALL] == names[BALL_PEBBLE] == names[BALL_FACET]
 
 
 @ti.func

@@ -39,7 +39,10 @@ class Model:
     particles (balls then pebbles) at the start; a pebble carries its ring's mass
     (the contact's inertial mass). The current values live in the State (radius
     expansion grows them).
-    body: (P,) i32, -1 for a ball, the ring index for a pebble.
+    body: (P,) i32, -1 for a ball, the ring index for a pebble, -2 - the facet index for a cap grip.
+    grips: tdem.grips.GripGeometry or None: glued balls or ridge pebbles, particles grip_start ..
+    grip_start + grip_count - 1 (after the pebbles), met with the ball_facet family; grip_offset (G,)
+    vec3 and grip_cap (G,) i32 on the device.
     family_params: (3, 7) f64 Table 1 rows BALL_BALL, BALL_FACET, BALL_PEBBLE (the
     Control holds the active table, which stages may change).
     laws: the tdem.laws.LAWS entry of each family, chosen at compile time.
@@ -51,7 +54,7 @@ class Model:
     def __init__(self, *, ball_count: int, radius: np.ndarray, mass: np.ndarray, inertia: np.ndarray,
                  body: np.ndarray, family_params: np.ndarray, facet_names: tuple[str, ...],
                  facet_normal: np.ndarray, dt: float, gravity: np.ndarray, local_damping: float, skin: float,
-                 initial_slots: int, rings: "RingGeometry | None" = None,
+                 initial_slots: int, rings: "RingGeometry | None" = None, grips=None,
                  law_names: tuple[str, str, str] = ("rrlinear",) * 3):
         self.ball_count = int(ball_count)
         self.initial_radius = np.asarray(radius, np.float64)
@@ -78,6 +81,15 @@ class Model:
         if rings is not None:
             storage.load(self.pebble_offset, rings.pebble_offset)
             storage.load(self.ring_mass, rings.mass)
+        # Cap grips (tdem.grips) follow the ring pebbles.
+        self.grips = grips
+        self.grip_start = self.ball_count + self.pebble_count
+        self.grip_count = grips.count if grips is not None else 0
+        self.grip_offset = storage.vectors(self.grip_count)
+        self.grip_cap = storage.scalars(ti.i32, self.grip_count)
+        if grips is not None:
+            storage.load(self.grip_offset, grips.offset)
+            storage.load(self.grip_cap, grips.cap)
 
     @property
     def particle_count(self) -> int:
@@ -101,9 +113,13 @@ def default_skin(radius: np.ndarray) -> float:
     return 0.2 * float(np.min(radius))
 
 
+# A cap grip's mass: the cap is kinematic, so a contact's inertial mass m1 m2 / (m1 + m2) is the ball's.
+GRIP_MASS = 1.0e20
+
+
 def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarray, *,
                 rings: RingGeometry | None = None, facet_names: tuple[str, ...] | None = None,
-                facet_normal: np.ndarray | None = None) -> Model:
+                facet_normal: np.ndarray | None = None, grips=None) -> Model:
     """Build the static model for balls (and the pebbles of optional rings)."""
     ball_radius = np.asarray(ball_radius, np.float64)
     ball_mass = sphere_mass(ball_radius, ball_density)
@@ -115,6 +131,11 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         mass.append(rings.mass[rings.pebble_ring])
         inertia.append(np.zeros(pebbles))
         body.append(rings.pebble_ring.astype(np.int32))
+    if grips is not None:
+        radius.append(grips.radius)
+        mass.append(np.full(grips.count, GRIP_MASS))
+        inertia.append(np.zeros(grips.count))
+        body.append(-2 - grips.cap.astype(np.int32))
     contact = config.contact
     families = np.array([family_row(contact.ball_ball), family_row(contact.ball_facet),
                          family_row(contact.ball_pebble)], np.float64)
@@ -137,6 +158,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         skin=config.neighbors.skin or default_skin(ball_radius),
         initial_slots=config.neighbors.slots or 12,
         rings=rings,
+        grips=grips,
     )
 
 

@@ -27,6 +27,7 @@ class Snapshot:
     wall_point: (W, 3) [m]; wall_kind: (W,) 0 pebble, 1 facet, 2 smooth ring (index in wall_index).
     facet_point: (F, 3) [m]; facet_load: (F, 3) force of the balls on each facet [N].
     ring_position: (R, 3) [m].
+    grip_position: (G, 3), grip_radius: (G,) the caps' glued balls or ridge pebbles [m] (solid in the layers).
     """
 
     step: int
@@ -48,6 +49,8 @@ class Snapshot:
     facet_point: np.ndarray
     facet_load: np.ndarray
     ring_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    grip_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    grip_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def read_snapshot(sim: Simulation) -> Snapshot:
@@ -78,6 +81,11 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     f_point = position[f_rows] - (0.5 * (radius[f_rows] + gap))[:, None] * facet_normal
 
     ring_count = m.rings.count if m.rings is not None else 0
+    wall_partner = partner[~is_ball]
+    grip_partner = wall_partner >= m.grip_start
+    if m.grips is not None:
+        wall_partner = np.where(grip_partner, m.grips.cap[np.clip(wall_partner - m.grip_start, 0, None)],
+                                wall_partner)
     r_rows = ring_of = np.zeros(0, np.int64)
     r_force = r_point = np.zeros((0, 3))
     if m.rings is not None and m.rings.smooth:
@@ -98,11 +106,14 @@ def read_snapshot(sim: Simulation) -> Snapshot:
         wall_ball=np.concatenate([rows[~is_ball], f_rows, r_rows]),
         wall_force=np.vstack([-force[~is_ball], facet_force, r_force]),
         wall_point=np.vstack([point[~is_ball], f_point, r_point]),
-        wall_kind=np.concatenate([np.zeros((~is_ball).sum(), np.int8), np.ones(len(f_rows), np.int8),
+        # A cap grip's contact is a facet contact (kind 1) of the grip's cap.
+        wall_kind=np.concatenate([np.where(grip_partner, 1, 0).astype(np.int8), np.ones(len(f_rows), np.int8),
                                   np.full(len(r_rows), 2, np.int8)]),
-        wall_index=np.concatenate([partner[~is_ball], f_cols, ring_of]),
+        wall_index=np.concatenate([wall_partner, f_cols, ring_of]),
         facet_point=facet_point, facet_load=sim.facet_loads(),
         ring_position=s.ring_position.to_numpy()[:ring_count],
+        grip_position=position_all[m.grip_start:m.grip_start + m.grip_count],
+        grip_radius=radius[m.grip_start:m.grip_start + m.grip_count],
     )
 
 
@@ -147,7 +158,9 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
     # Uniformity (issue 8, item 4): ten layers of equal height between the caps.
     distance = np.linalg.norm(snap.position[snap.contact_j] - snap.position[snap.contact_i], axis=1)
     lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
-    layer_porosity = layers.layer_porosity(snap.position, snap.radius, bottom[2], top[2], area,
+    solid_position = np.vstack([snap.position, snap.grip_position]) if len(snap.grip_radius) else snap.position
+    solid_radius = np.concatenate([snap.radius, snap.grip_radius]) if len(snap.grip_radius) else snap.radius
+    layer_porosity = layers.layer_porosity(solid_position, solid_radius, bottom[2], top[2], area,
                                            contact_point=snap.contact_point, contact_overlap_volume=lens)
     profile = None
     if shear_start_position is not None and len(shear_start_position) == len(snap.position):

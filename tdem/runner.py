@@ -300,7 +300,7 @@ def restore_run(run, arrays: dict[str, np.ndarray], meta: dict) -> dict:
 
 
 AGREE_SECTIONS = ("simulation.dt", "simulation.gravity", "simulation.seed", "damping", "contact", "neighbors",
-                  "specimen", "ring")
+                  "specimen", "ring", "caps")
 
 
 def _raw(config: Config) -> dict:

@@ -32,9 +32,11 @@ vec3 = ti.math.vec3
 @ti.kernel
 def step_kernel(law_key: ti.template(), ring_kind: ti.template(), pv: V2, ps: F2, motion: F1, count: I1, sv: V3,
                 si: I3, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
-                pebble_offset: V1, ring_mass: F1, params: F2, control: F1, ball_count: ti.i32, facet_count: ti.i32,
-                ring_count: ti.i32, pebbles_per_ring: ti.i32, ring_height: ti.f64, ring_radius: ti.f64,
-                alpha: ti.f64, dt: ti.f64):
+                pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1, grip_load: V2,
+                params: F2,
+                control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
+                grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
+                dt: ti.f64):
     """One time step of the whole model: contacts, gather and integration, boundary motion.
 
     law_key: tdem.laws.family_laws key; ring_kind: index into boundaries.RING_KINDS.
@@ -48,8 +50,8 @@ def step_kernel(law_key: ti.template(), ring_kind: ti.template(), pv: V2, ps: F2
         mi = ps[MASS, i]
         force = vec3(0.0)
         torque = vec3(0.0)
-        contacts.listed_contacts(law_key, params, pv, ps, count, sv, si, ball_count, dt, i, xi, vi, wi, ri, mi,
-                                 force, torque)
+        contacts.listed_contacts(law_key, params, pv, ps, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
+                                 ri, mi, force, torque)
         boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, facet_velocity, facet_count, dt, i, xi, vi,
                                         wi, ri, mi, force, torque)
         if ti.static(ring_kind == boundaries.SmoothRings.kind):
@@ -60,6 +62,8 @@ def step_kernel(law_key: ti.template(), ring_kind: ti.template(), pv: V2, ps: F2
     gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
     integrate.gather_and_integrate(pv, ps, sv, rev, motion, gravity, ball_count, alpha, dt)
     boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
+    boundaries.CapGrips.advance(pv, ps, sv, si, rev, fg, facet_velocity, grip_shift, grip_offset, grip_cap,
+                                grip_load, motion, grip_start, grip_count, facet_count)
     if ti.static(ring_kind == boundaries.PebbleRings.kind):
         boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
                                        pebbles_per_ring, control[RINGS_FREE], alpha, dt)
@@ -128,8 +132,10 @@ class Simulation:
         ring_count, per_ring, height, inner = self._ring_scalars
         step_kernel(m.law_key, rings.kind, s.pv, s.ps, s.motion, slots.count, slots.sv, slots.si, s.reverse.rev,
                     planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
-                    m.pebble_offset, m.ring_mass, c.params, c.values, m.ball_count, m.facet_count, ring_count,
-                    per_ring, height, inner, m.local_damping, m.dt)
+                    m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap, s.grips.load,
+                    c.params, c.values,
+                    m.ball_count, m.facet_count, ring_count, per_ring, m.grip_start, m.grip_count, height, inner,
+                    m.local_damping, m.dt)
 
     def scale_ball_radii(self, factor: float) -> None:
         """Grow (or shrink) every ball by ``factor`` and zero velocities (radius expansion)."""
@@ -158,11 +164,14 @@ class Simulation:
         return int(self.state.slots.live().sum())
 
     def facet_loads(self) -> np.ndarray:
-        """(F, 3) f64 force the balls exert on each facet [N], from the last step."""
+        """(F, 3) f64 force the balls exert on each facet [N], from the last step (its cap grips included)."""
         planes = self.state.planes
-        boundaries.plane_loads(planes.fv, self.model.ball_count, self.model.facet_count, planes.block_load,
-                               planes.load)
-        return planes.load.to_numpy()[: self.model.facet_count]
+        f = self.model.facet_count
+        boundaries.plane_loads(planes.fv, self.model.ball_count, f, planes.block_load, planes.load)
+        load = planes.load.to_numpy()[:f]
+        if self.model.grip_count:
+            load = load + self.state.grips.load.to_numpy()[:f, 0]
+        return load
 
     def cap_state(self, cap: int, other_cap: int, emod: float) -> tuple[float, float, float]:
         """(z load of the balls on facet ``cap`` [N], summed normal stiffness pi E r of its contacts [N/m],
@@ -171,6 +180,10 @@ class Simulation:
         boundaries.cap_state(planes.fv, planes.fa, planes.fg, self.state.ps, self.model.ball_count, cap, other_cap,
                              emod, planes.block_load, self._servo_out)
         load, stiffness, height = self._servo_out.to_numpy()
+        if self.model.grip_count:  # the cap's glued balls or ridges carry part of its load
+            grip_force, (geometric, _, _) = self.state.grips.load.to_numpy()[cap]
+            load += grip_force[2]  # the force on the grips is the force on the cap
+            stiffness += math.pi * emod * geometric
         return float(load), float(stiffness), float(height)
 
     def restore(self, arrays: dict[str, np.ndarray]) -> None:
@@ -185,6 +198,7 @@ class Simulation:
         c = self.control
         out = self.state.to_arrays()
         out.update(control_family_params=c.family_params, control_facet_velocity=c.facet_velocity.copy(),
+                   control_grip_shift=c.grip_shift.copy(),
                    control_gravity=np.array(c.gravity, np.float64),
                    control_rings_free=np.array([int(c.rings_free)], np.int64))
         return out
@@ -195,6 +209,8 @@ class Simulation:
         c.family_params = arrays["control_family_params"]
         for index, velocity in enumerate(np.asarray(arrays["control_facet_velocity"]).reshape(-1, 3)):
             c.set_facet_velocity(index, velocity)
+        for index, shift in enumerate(np.asarray(arrays.get("control_grip_shift", c.grip_shift)).reshape(-1, 3)):
+            c.set_grip_shift(index, shift)
         c.gravity = tuple(float(g) for g in arrays["control_gravity"])
         c.rings_free = bool(arrays["control_rings_free"][0])
         self.restore(arrays)

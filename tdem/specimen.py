@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import generate, grading
+from . import generate, grading, grips
 from .boundaries import RingGeometry, ring_stack
 from .config import Config
 from .model import build_model, default_skin
@@ -40,13 +40,36 @@ class Specimen:
     rings: RingGeometry
 
 
-def ball_radii(config: Config, rng: np.random.Generator) -> np.ndarray:
-    """Radii [m] sampled from the grading; the count fills the mould at the target porosity."""
+def ball_radii(config: Config, rng: np.random.Generator, grip_volume: float = 0.0) -> np.ndarray:
+    """Radii [m] sampled from the grading; the count fills the mould at the target porosity (the
+    solid volume of any cap grips, ``grip_volume`` [m^3], counted as part of the fill)."""
     spec = config.specimen
     g = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
     mould = generate.Cylinder(0.5 * spec.diameter, 0.0, spec.mould_height)
-    count = spec.particle_count or int(round(grading.count_for_volume(g, (1.0 - spec.porosity) * mould.volume)))
+    solid = max((1.0 - spec.porosity) * mould.volume - grip_volume, 0.0)
+    count = spec.particle_count or int(round(grading.count_for_volume(g, solid)))
     return grading.sample_radii(g, count, rng)
+
+
+def cap_grips(config: Config, radius: float, *, rng_seed: int):
+    """The glued balls or ridge pebbles of both caps ([caps]), or None for flat caps.
+
+    Glued balls come from their own random stream (seeded from the run's seed), so that the
+    balls of the specimen are the same whatever the cap kind.
+    """
+    caps = config.caps
+    if caps.kind == "flat":
+        return None
+    spec = config.specimen
+    g = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
+    rng = np.random.default_rng([rng_seed, 8])
+    try:
+        return grips.cap_grips(caps.kind, face_radius=radius, caps=((CAP_BOTTOM, 1.0), (CAP_TOP, -1.0)),
+                               facet_count=2 + len(config.facets), coverage=caps.coverage,
+                               ridge_height=caps.ridge_height, ridge_spacing=caps.ridge_spacing,
+                               sample_radii=lambda n: grading.sample_radii(g, n, rng), rng=rng)
+    except ValueError as err:
+        raise ValueError(f"caps: {err}") from None
 
 
 def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
@@ -54,13 +77,15 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     spec, ring_cfg = config.specimen, config.ring
     rng = np.random.default_rng(config.simulation.seed)
     radius = 0.5 * spec.diameter
-    target_radius = ball_radii(config, rng)
+    grip = cap_grips(config, radius, rng_seed=config.simulation.seed)
+    target_radius = ball_radii(config, rng, grip.solid_volume if grip is not None else 0.0)
     rings = ring_stack(radius, spec.ring_cover * spec.mould_height, height=ring_cfg.height, thickness=ring_cfg.thickness,
                        density=ring_cfg.density, pebble_radius=ring_cfg.pebble_radius,
                        pebble_spacing=ring_cfg.pebble_spacing, smooth=ring_cfg.kind == "smooth")
-    # Keep the balls a pebble-free margin away from the ring face and caps.
+    # Keep the balls a pebble-free margin away from the ring face and caps (and their grips).
     margin = 0.02 * float(target_radius.min())
-    mould = generate.Cylinder(radius - margin, margin, spec.mould_height - margin)
+    low, high = (grip.thickness[CAP_BOTTOM], grip.thickness[CAP_TOP]) if grip is not None else (0.0, 0.0)
+    mould = generate.Cylinder(radius - margin, margin + low, spec.mould_height - margin - high)
     scale = generate.initial_scale(target_radius, mould)
     position = generate.place_on_lattice(target_radius, mould, scale, rng)
 
@@ -68,16 +93,17 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     names = CAP_NAMES + tuple(f.name for f in config.facets)
     normals = np.vstack([facet_normal, np.array([f.normal for f in config.facets]).reshape(-1, 3)])
     model = build_model(config, target_radius * scale, np.full(len(target_radius), spec.density), rings=rings,
-                        facet_names=names, facet_normal=normals)
+                        facet_names=names, facet_normal=normals, grips=grip)
     # Skin from the final radii: the reduced start radii would make it needlessly small.
     model.skin = config.neighbors.skin or default_skin(target_radius)
     pebbles = np.zeros((len(rings.pebble_ring), 3))
     pebbles[:] = rings.pebble_offset
     pebbles[:, 2] += rings.z_center[rings.pebble_ring]
-    all_position = np.vstack([position, pebbles])
-    zeros = np.zeros_like(all_position)
     points = np.vstack([[[0.0, 0.0, 0.0], [0.0, 0.0, spec.mould_height]],
                         np.array([f.point for f in config.facets]).reshape(-1, 3)])
+    grip_position = points[grip.cap] + grip.offset if grip is not None else np.zeros((0, 3))
+    all_position = np.vstack([position, pebbles, grip_position])
+    zeros = np.zeros_like(all_position)
     velocities = np.vstack([np.zeros((2, 3)), np.array([f.velocity for f in config.facets]).reshape(-1, 3)])
     sim = make_simulation(model, all_position, zeros, zeros, points, velocities, rings_free=False)
     return sim, Specimen(radius=radius, area=math.pi * radius**2, mould_height=spec.mould_height,

@@ -357,7 +357,8 @@ def preparation_params(table1: np.ndarray, cfg) -> np.ndarray:
 
 def specimen_porosity(run: Run, region: str) -> float:
     """Porosity [-] of the specimen now: ``mould``, between the caps over the whole cross-section
-    (ball volumes cut by the cap planes, ball-ball overlaps taken off); ``spheres``, the mean of the
+    (ball volumes, and any glued balls or ridge pebbles, cut by the cap planes, ball-ball overlaps
+    taken off); ``spheres``, the mean of the
     five measurement spheres (the /series porosity)."""
     from . import layers, measure, observe
 
@@ -370,8 +371,30 @@ def specimen_porosity(run: Run, region: str) -> float:
         return float(m.values["porosity"])
     distance = np.linalg.norm(snap.position[snap.contact_j] - snap.position[snap.contact_i], axis=1)
     lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
-    return float(layers.layer_porosity(snap.position, snap.radius, bottom[2], top[2], run.specimen.area, layers=1,
-                                       contact_point=snap.contact_point, contact_overlap_volume=lens)[0])
+    solid_position = np.vstack([snap.position, snap.grip_position])  # glued balls and ridges are solid too
+    solid_radius = np.concatenate([snap.radius, snap.grip_radius])
+    return float(layers.layer_porosity(solid_position, solid_radius, bottom[2], top[2], run.specimen.area,
+                                       layers=1, contact_point=snap.contact_point, contact_overlap_volume=lens)[0])
+
+
+def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
+    """Move each gripped cap's plane ``thickness`` into the specimen, in front of its glued balls or
+    ridges (hold), or back to its face (release), the grips staying where they are.
+
+    While expanding, a ball that slipped between grips would grow there and be wedged, overlapped,
+    against immovable grips and the plane; with the plane in front the balls grow clear of them, and
+    settle onto and between them once the plane is back (tdem.boundaries.CapGrips, grip_shift).
+    """
+    grips = sim.model.grips
+    if grips is None:
+        return
+    points = sim.state.facet_point.to_numpy()
+    for facet, thickness in enumerate(grips.thickness):
+        if thickness > 0.0:
+            step = thickness * sim.model.facet_normal[facet]
+            points[facet] += step if hold else -step
+            sim.control.set_grip_shift(facet, -step if hold else np.zeros(3))
+    sim.state.facet_point.from_numpy(points)
 
 
 # Generate stage phases: expanding (increments, then relaxing overlaps), the friction loop, done.
@@ -398,6 +421,7 @@ class GenerateStage(Stage):
         # The top cap holds a small stress instead of a fixed mould height, so
         # the locked-in overlaps of a jammed expansion can relax.
         self.servo = Servo(run.config.servo)
+        hold_planes_before_grips(run.sim, hold=True)
         self.done_increments = 0
         self.last_increment = run.sim.state.step
         self.overlap = math.inf
@@ -493,6 +517,7 @@ class GenerateStage(Stage):
     def finish(self, run: Run) -> None:
         run.sim.set_friction(self.working_params)
         run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+        hold_planes_before_grips(run.sim, hold=False)
 
     def stop_condition(self) -> str:
         cfg = self.config
@@ -557,6 +582,8 @@ class SettleStage(Stage):
         return f"stops when the unbalanced ratio is below {self.config.ratio:g}"
 
     def progress(self, run: Run) -> str:
+        if getattr(self, "servo", None) is None:  # not set up
+            return f"unbalanced ratio {self.ratio:.3g}"
         cap = f"top cap {self.servo.stress / 1e3:.2f} kPa"
         if self.config.stress > 0.0:
             cap += f" (servo target {self.config.stress / 1e3:g} kPa)"

@@ -67,6 +67,7 @@ class State:
         self.boundaries = boundaries_for(model, facet_point)
         self.planes = self.boundaries[0]
         self.rings = self.boundaries[1] if len(self.boundaries) > 1 else None
+        self.grips = self.boundaries[2]
         for boundary in self.boundaries:
             for key, view in boundary.views().items():
                 setattr(self, key, view)
@@ -106,8 +107,9 @@ class State:
 
 
 class Control:
-    """What stages set, mirrored on the device: facet velocities (F, 3) [m/s], gravity (3,) [m/s^2],
-    whether rings may move, and the active contact-family table (3, 7) (e.g. frictionless expansion).
+    """What stages set, mirrored on the device: facet velocities (F, 3) [m/s], cap-grip shifts (F, 3) [m],
+    gravity (3,) [m/s^2], whether rings may move, and the active contact-family table (3, 7) (e.g.
+    frictionless expansion).
 
     Device arrays: facet_velocity_d (F,) vec3, values (4,) f64 (GRAVITY.., RINGS_FREE), params (3, 9) f64
     (the table with tdem.laws.with_derived columns).
@@ -117,6 +119,10 @@ class Control:
                  family_params: np.ndarray | None = None):
         self.facet_velocity = np.asarray(facet_velocity, np.float64).reshape(-1, 3).copy()
         self.facet_velocity_d = vectors(len(self.facet_velocity))
+        # Where each facet's cap grips sit relative to its point + offset (tdem.boundaries.CapGrips):
+        # nonzero while the generate stage holds the plane in front of the grips.
+        self.grip_shift = np.zeros_like(self.facet_velocity)
+        self.grip_shift_d = vectors(len(self.facet_velocity))
         self.values = scalars(ti.f64, 4)
         self.params = scalars(ti.f64, 3, laws.DEVICE_PARAM_COUNT)
         self._values = np.zeros(4)
@@ -124,6 +130,10 @@ class Control:
         self.rings_free = rings_free
         self.family_params = np.zeros((3, 7)) if family_params is None else family_params
         storage.load(self.facet_velocity_d, self.facet_velocity)
+
+    def set_grip_shift(self, index: int, shift: np.ndarray) -> None:
+        self.grip_shift[index] = shift
+        self.grip_shift_d[index] = self.grip_shift[index].tolist()
 
     def set_facet_velocity(self, index: int, velocity: np.ndarray) -> None:
         self.facet_velocity[index] = velocity

@@ -1,0 +1,185 @@
+"""Caps that grip (issue 8, item 3): glued balls and ridges on the cap faces."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tdem import config, grips, laws, observe, specimen, stages
+from tdem.model import BALL_FACET
+from tdem.specimen import CAP_BOTTOM, CAP_TOP
+
+
+def test_glued_layer_covers_the_face_without_overlaps():
+    rng = np.random.default_rng(4)
+    face, coverage = 15e-3, 0.3
+    radii = rng.uniform(0.7e-3, 1.4e-3, 2000)
+    offset, r = grips.glued_layer(radii, face, coverage, -1.0, rng)
+    covered = np.sum(math.pi * r**2) / (math.pi * face**2)
+    # Placement stops at the first ball past the coverage: at most one disc over it.
+    assert coverage <= covered < coverage + math.pi * r.max() ** 2 / (math.pi * face**2)
+    np.testing.assert_array_equal(r, radii[: len(r)])  # the grading's radii, in their sampled order
+    np.testing.assert_array_equal(offset[:, 2], -r)  # resting on a face whose normal is -z (a top cap)
+    assert np.all(np.hypot(offset[:, 0], offset[:, 1]) + r <= face)
+    gap = np.linalg.norm(offset[:, None, :2] - offset[None, :, :2], axis=2) - (r[:, None] + r[None, :])
+    np.fill_diagonal(gap, 1.0)
+    assert gap.min() >= 0.0
+    with pytest.raises(ValueError, match="lower caps.coverage"):
+        grips.glued_layer(np.full(5000, 1e-3), 10e-3, 0.5, 1.0, rng, tries=20000)
+
+
+def test_ridges_are_closed_rows_of_the_stated_height_and_spacing():
+    face, height, spacing = 15e-3, 1e-3, 4e-3
+    offset, r = grips.ridge_rows(face, height, spacing, 1.0)
+    np.testing.assert_array_equal(r, 0.5 * height)
+    np.testing.assert_array_equal(offset[:, 2], 0.5 * height)  # tops at `height` above the face
+    rho = np.hypot(offset[:, 0], offset[:, 1])
+    rows = np.unique(np.round(rho / spacing, 9))
+    np.testing.assert_array_equal(rows, [1, 2, 3])  # 4 x 4 mm + 0.5 mm > 15 mm
+    for k in rows:
+        ring = offset[np.isclose(rho, k * spacing)]
+        assert len(ring) == math.ceil(2 * math.pi * k * spacing / (0.5 * height))
+        # Neighbours along a row at most one pebble radius apart: no gap a ball could enter.
+        phi = np.sort(np.arctan2(ring[:, 1], ring[:, 0]))
+        chord = 2 * k * spacing * np.sin(0.5 * np.diff(np.append(phi, phi[0] + 2 * math.pi)))
+        assert chord.max() <= 0.5 * height * (1 + 1e-12)
+
+
+def test_cap_config_checks():
+    base = '[specimen]\ndiameter = 0.03\nmould_height = 0.01\n[[stages]]\nkind = "generate"\n'
+    with pytest.raises(config.ConfigError, match=r"caps.kind: must be one of \['flat', 'glued', 'ridges'\]"):
+        config.load_text(base, ("caps.kind=knurled",))
+    with pytest.raises(config.ConfigError, match=r"caps.coverage: must be <= 0.5"):
+        config.load_text(base, ("caps.coverage=0.6",))
+    with pytest.raises(config.ConfigError, match=r"caps.ridge_height: .* more than half"):
+        config.load_text(base, ("caps.kind=ridges", "caps.ridge_height=3e-3"))
+    with pytest.raises(config.ConfigError, match=r"caps.ridge_spacing: must be at least the ridge height"):
+        config.load_text(base, ("caps.kind=ridges", "caps.ridge_spacing=0.5e-3"))
+    assert config.load_text(base).caps.kind == "flat"
+
+
+GRIPPED = """
+[simulation]
+dt = 1.0e-6
+seed = 5
+[specimen]
+diameter = 0.022
+mould_height = 0.010
+porosity = 0.40
+[contact.ball_facet]   # distinct from ball_pebble, no dashpots: F_n = kn x overlap exactly, |F_s| <= fric F_n
+emod = 3.0e7
+dp_nratio = 0.0
+dp_sratio = 0.0
+[servo]
+max_velocity = 0.2
+every = 6
+[[stages]]
+kind = "generate"
+increments = 4
+cycles = 300
+overlap_tolerance = 0.03
+record_every = 500
+[[stages]]
+kind = "settle"
+ratio = 0.05
+record_every = 500
+[[stages]]
+kind = "consolidate"
+stress = 100.0e3
+hold_steps = 600
+ratio = 0.05
+record_every = 500
+[[stages]]
+kind = "shear"
+strain_rate = 2.0
+target_strain = 0.01
+record_every = 500
+"""
+
+
+class GripLog:
+    """At every record: how far each grip is from its cap point + offset, and where the caps are."""
+
+    def __init__(self):
+        self.error = 0.0
+        self.caps = []
+
+    def record(self, run, stage_index):
+        m = run.sim.model
+        position = run.sim.state.position.to_numpy()[m.grip_start:m.grip_start + m.grip_count]
+        caps = run.sim.state.facet_point.to_numpy()
+        # While generating, the plane stands in front of the grips (the control's grip_shift).
+        shift = run.sim.control.grip_shift
+        if run.stage_names[stage_index] == "generate" and run.sim.state.step > 0:
+            np.testing.assert_allclose(shift[:2, 2], [-m.grips.thickness[0], m.grips.thickness[1]], rtol=1e-12)
+        elif run.stage_names[stage_index] != "generate":
+            assert not shift.any()
+        expected = caps[m.grips.cap] + shift[m.grips.cap] + m.grips.offset
+        self.error = max(self.error, float(np.abs(position - expected).max()))
+        self.caps.append(caps[:2].copy())
+
+    def close(self):
+        pass
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["glued", "ridges"])
+def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
+    cfg = config.load_text(GRIPPED, (f"caps.kind={kind}",))
+    sim, spec = specimen.build_specimen(cfg)
+    m = sim.model
+    assert m.grip_count > 50 and m.grip_start == m.ball_count + m.pebble_count
+    assert set(np.unique(m.grips.cap)) == {CAP_BOTTOM, CAP_TOP}
+    log = GripLog()
+    stage_list = stages.build_stages(cfg)
+    run = stages.Run(sim=sim, sinks=[log], stage_names=tuple(s.name for s in stage_list), config=cfg, specimen=spec)
+    start = sim.state.position.to_numpy()[m.grip_start:]
+    generated = {}
+
+    class AfterGenerate(stages.Monitor):
+        def stage_done(self, run, stage_index):
+            if stage_index == 0:
+                generated["grips"] = run.sim.state.position.to_numpy()[m.grip_start:]
+
+    stages.run_stages(run, stage_list, monitor=AfterGenerate())
+    # Holding the plane in front and releasing it never moved the bottom grips (that cap stands still
+    # in generation; the top's rode its servo).
+    bottom = m.grips.cap == CAP_BOTTOM
+    np.testing.assert_allclose(generated["grips"][bottom], start[bottom], rtol=0, atol=1e-17)
+    # The caps moved (the top up and down on its servo, the bottom along x in shear) ...
+    caps = np.array(log.caps)
+    assert np.ptp(caps[:, CAP_TOP, 2]) > 0.1e-3 and caps[-1, CAP_BOTTOM, 0] > 0.009 * 8e-3
+    # ... and every grip kept its place on its cap to round-off (positions ~1e-2 m: eps ~ 2e-18 m).
+    assert log.error < 1e-16
+    # Ball-grip contacts are ball_facet contacts: with no normal dashpot the normal force is
+    # kn x overlap with kn = pi E r_min^2 / (r1 + r2) of the ball_facet family (E = 3e7, not
+    # ball_pebble's 4e7 or ball_ball's 1.5e7), and the shear force within its friction (0.9).
+    s = sim.state
+    rows, cols = np.nonzero(s.slots.live())
+    partner = s.slots.partner.to_numpy()[: m.ball_count][rows, cols]
+    on_grip = partner >= m.grip_start
+    assert on_grip.sum() > 20
+    i, j = rows[on_grip], partner[on_grip]
+    # The slot forces are those of the last step, taken before it moved the particles by v dt
+    # (balls and grips alike): evaluate the geometry there.
+    x, r = s.position.to_numpy() - s.velocity.to_numpy() * m.dt, s.radii()
+    branch = x[j] - x[i]
+    distance = np.linalg.norm(branch, axis=1)
+    normal = branch / distance[:, None]
+    force = s.slots.force.to_numpy()[: m.ball_count][rows, cols][on_grip]
+    normal_force = np.einsum("ij,ij->i", force, normal)
+    emod = m.family_params[BALL_FACET, laws.EMOD]
+    assert emod == 3.0e7
+    kn = math.pi * emod * np.minimum(r[i], r[j]) ** 2 / (r[i] + r[j])
+    np.testing.assert_allclose(normal_force, kn * (r[i] + r[j] - distance), rtol=1e-9)
+    shear = np.linalg.norm(force - normal_force[:, None] * normal, axis=1)
+    fric = m.family_params[BALL_FACET, laws.FRIC]
+    assert np.all(shear <= fric * normal_force * (1 + 1e-9))
+    # The caps' loads include their grips: the servo held the consolidation target with them.
+    assert abs(stage_list[2].servo.stress - 100e3) < 0.02 * 100e3
+    # In a snapshot a grip contact is a contact with its cap (kind 1, index of the cap).
+    snap = observe.read_snapshot(sim)
+    plane_contacts = int((s.facet_active.to_numpy()[: m.ball_count] == 1).sum())
+    assert (snap.wall_kind == 1).sum() == on_grip.sum() + plane_contacts
+    assert set(np.unique(snap.wall_index[snap.wall_kind == 1])) <= {CAP_BOTTOM, CAP_TOP}
+    np.testing.assert_array_equal(snap.grip_radius, m.grips.radius)
