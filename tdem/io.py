@@ -37,7 +37,7 @@ UNITS: dict[str, str] = {
     # /snapshots/<step> and /trajectory
     "position": "m", "radius": "m", "velocity": "m/s", "angular_velocity": "rad/s", "displacement": "m",
     "ring_position": "m", "contact_pairs": "1", "contact_force": "N", "contact_normal": "1",
-    "contact_point": "m",
+    "contact_point": "m", "grip_position": "m", "grip_radius": "m",
 }
 
 

@@ -130,7 +130,8 @@ class SeriesSink:
         displacement = snap.position - start if start is not None and len(start) == len(snap.position) \
             else np.zeros_like(snap.position)
         top = snap.facet_point[CAP_TOP]
-        self.writer.write_snapshot(step, {
+        grips = {"grip_position": snap.grip_position, "grip_radius": snap.grip_radius} if len(snap.grip_radius) else {}
+        self.writer.write_snapshot(step, {**grips,
             "position": snap.position, "radius": snap.radius, "velocity": snap.velocity,
             "angular_velocity": snap.spin, "displacement": displacement,
             "ring_position": snap.ring_position,

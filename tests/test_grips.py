@@ -183,3 +183,37 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
     assert (snap.wall_kind == 1).sum() == on_grip.sum() + plane_contacts
     assert set(np.unique(snap.wall_index[snap.wall_kind == 1])) <= {CAP_BOTTOM, CAP_TOP}
     np.testing.assert_array_equal(snap.grip_radius, m.grips.radius)
+
+
+@pytest.mark.slow
+def test_a_glued_run_stopped_while_generating_resumes_bit_for_bit():
+    """The plane held in front of the grips (the control's grip_shift) and the grips' loads are in the
+    checkpoint: stopped mid-generation and resumed, the run ends where it would have."""
+    from test_preparation import StopAt
+
+    from tdem import runner
+
+    text = GRIPPED[: GRIPPED.index('[[stages]]\nkind = "settle"')]
+    cfg = config.load_text(text, ("caps.kind=glued",))
+
+    def build():
+        sim, spec = specimen.build_specimen(cfg)
+        stage_list = stages.build_stages(cfg)
+        return stages.Run(sim=sim, sinks=[], stage_names=("generate",), config=cfg, specimen=spec), stage_list
+
+    reference, stage_list = build()
+    stages.run_stages(reference, stage_list)
+    stop = StopAt(reference.sim.state.step // 2)
+    stopped, stage_list = build()
+    with pytest.raises(KeyboardInterrupt):
+        stages.run_stages(stopped, stage_list, monitor=stop)
+    arrays, meta = stop.saved
+    assert np.abs(arrays["sim/control_grip_shift"]).max() > 0  # stopped with the planes held in front
+    run, stage_list = build()
+    stages.run_stages(run, stage_list, resume=runner.restore_run(run, arrays, meta))
+    a, b = run.sim.export_arrays(), reference.sim.export_arrays()
+    listed = np.arange(a["slots_partner"].shape[1])[None, :] < a["slots_count"][:, None]
+    slot_names = ("slots_partner", "slots_shear", "slots_roll", "slots_active")
+    assert [k for k in slot_names if a[k][listed].tobytes() != b[k][listed].tobytes()] == []
+    assert [k for k in a if k not in slot_names and a[k].tobytes() != b[k].tobytes()] == []
+    assert not a["control_grip_shift"].any()  # released at the end of generation
