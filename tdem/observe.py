@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import analysis, measure
+from . import analysis, layers, measure
 from .simulation import Simulation
 
 
@@ -27,6 +27,7 @@ class Snapshot:
     wall_point: (W, 3) [m]; wall_kind: (W,) 0 pebble, 1 facet, 2 smooth ring (index in wall_index).
     facet_point: (F, 3) [m]; facet_load: (F, 3) force of the balls on each facet [N].
     ring_position: (R, 3) [m].
+    grip_position: (G, 3), grip_radius: (G,) the caps' glued balls or ridge pebbles [m] (solid in the layers).
     """
 
     step: int
@@ -48,6 +49,8 @@ class Snapshot:
     facet_point: np.ndarray
     facet_load: np.ndarray
     ring_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    grip_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    grip_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def read_snapshot(sim: Simulation) -> Snapshot:
@@ -78,6 +81,11 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     f_point = position[f_rows] - (0.5 * (radius[f_rows] + gap))[:, None] * facet_normal
 
     ring_count = m.rings.count if m.rings is not None else 0
+    wall_partner = partner[~is_ball]
+    grip_partner = wall_partner >= m.grip_start
+    if m.grips is not None:
+        wall_partner = np.where(grip_partner, m.grips.cap[np.clip(wall_partner - m.grip_start, 0, None)],
+                                wall_partner)
     r_rows = ring_of = np.zeros(0, np.int64)
     r_force = r_point = np.zeros((0, 3))
     if m.rings is not None and m.rings.smooth:
@@ -98,11 +106,14 @@ def read_snapshot(sim: Simulation) -> Snapshot:
         wall_ball=np.concatenate([rows[~is_ball], f_rows, r_rows]),
         wall_force=np.vstack([-force[~is_ball], facet_force, r_force]),
         wall_point=np.vstack([point[~is_ball], f_point, r_point]),
-        wall_kind=np.concatenate([np.zeros((~is_ball).sum(), np.int8), np.ones(len(f_rows), np.int8),
+        # A cap grip's contact is a facet contact (kind 1) of the grip's cap.
+        wall_kind=np.concatenate([np.where(grip_partner, 1, 0).astype(np.int8), np.ones(len(f_rows), np.int8),
                                   np.full(len(r_rows), 2, np.int8)]),
-        wall_index=np.concatenate([partner[~is_ball], f_cols, ring_of]),
+        wall_index=np.concatenate([wall_partner, f_cols, ring_of]),
         facet_point=facet_point, facet_load=sim.facet_loads(),
         ring_position=s.ring_position.to_numpy()[:ring_count],
+        grip_position=position_all[m.grip_start:m.grip_start + m.grip_count],
+        grip_radius=radius[m.grip_start:m.grip_start + m.grip_count],
     )
 
 
@@ -112,14 +123,19 @@ class SpecimenMeasurement:
 
     values: dict[str, float]
     measure_stress: np.ndarray  # (5, 3, 3) compression positive [Pa]
+    # layer_displacement (10, 2) [m], layer_porosity (10,) [-] (tdem.layers)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, specimen_radius: float,
                      cap_bottom: int, cap_top: int, bottom_start: np.ndarray, height_reference: float | None,
-                     direction_rad: float, signed: bool) -> SpecimenMeasurement:
-    """Cap stresses, strains and measurement-sphere quantities of one snapshot.
+                     direction_rad: float, signed: bool, shear_start_position: np.ndarray | None = None,
+                     top_start: np.ndarray | None = None) -> SpecimenMeasurement:
+    """Cap stresses, strains, measurement-sphere quantities and layer diagnostics of one snapshot.
 
     bottom_start: (3,) bottom-cap point when shear began (zero before shear);
+    shear_start_position: (N, 3) ball centres when shear began, None before shear (the layer
+    displacements, slips and uniformity are then NaN); top_start: (3,) top-cap point then;
     height_reference: H0 at the end of consolidation, or None before it;
     signed: shear strain/stress projected on the shear direction (monotonic,
     cyclic) rather than their magnitude (bidirectional paths).
@@ -129,12 +145,29 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
     height = float(top[2] - bottom[2])
     displacement = (bottom - bottom_start)[:2]
     tau = -snap.facet_load[cap_bottom][:2] / area  # the soil resists the cap's drag
+    tau_top = snap.facet_load[cap_top][:2] / area  # ... and drags the top cap along
     vertical = float(snap.facet_load[cap_top][2] / area)
     direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
     if signed:
         gamma, shear = float(displacement @ direction / height), float(tau @ direction)
+        shear_top = float(tau_top @ direction)
     else:
         gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
+        shear_top = float(np.linalg.norm(tau_top))
+
+    # Uniformity (issue 8, item 4): ten layers of equal height between the caps.
+    distance = np.linalg.norm(snap.position[snap.contact_j] - snap.position[snap.contact_i], axis=1)
+    lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
+    solid_position = np.vstack([snap.position, snap.grip_position]) if len(snap.grip_radius) else snap.position
+    solid_radius = np.concatenate([snap.radius, snap.grip_radius]) if len(snap.grip_radius) else snap.radius
+    layer_porosity = layers.layer_porosity(solid_position, solid_radius, bottom[2], top[2], area,
+                                           contact_point=snap.contact_point, contact_overlap_volume=lens)
+    profile = None
+    if shear_start_position is not None and len(shear_start_position) == len(snap.position):
+        top_moved = top - (top_start if top_start is not None else top)
+        profile = layers.displacement_profile(snap.position, snap.radius, snap.position - shear_start_position,
+                                              bottom[2], top[2], bottom - bottom_start, top_moved)
+    nan = float("nan")
 
     sphere_radius = measure.measurement_sphere_radius(height)
     centres = measure.five_sphere_centers(specimen_radius, height, z_bottom=float(bottom[2]))
@@ -176,5 +209,11 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
         "sigma_1": float(principal[0]), "sigma_2": float(principal[1]), "sigma_3": float(principal[2]),
         "xi_boundary_deg": xi_boundary,
         "force_orientation_deg": analysis.rose_principal_deg(rose),
+        # Issue 8, item 4: each cap's shear stress, the slip at each cap, uniformity (tdem.layers).
+        "shear_stress_top": shear_top, "shear_stress_bottom": shear,
+        "slip_bottom": profile.slip_bottom if profile else nan, "slip_top": profile.slip_top if profile else nan,
+        "uniformity": profile.uniformity if profile else nan,
     }
-    return SpecimenMeasurement(values=values, measure_stress=stress)
+    arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
+              "layer_porosity": layer_porosity}
+    return SpecimenMeasurement(values=values, measure_stress=stress, arrays=arrays)

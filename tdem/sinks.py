@@ -45,7 +45,8 @@ class Recorder:
                 self.snapshot, self.previous, area=run.specimen.area, specimen_radius=run.specimen.radius,
                 cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP,
                 bottom_start=run.shear_start, height_reference=run.height_reference,
-                direction_rad=run.shear_direction, signed=run.shear_signed)
+                direction_rad=run.shear_direction, signed=run.shear_signed,
+                shear_start_position=run.shear_start_position, top_start=run.shear_start_top)
 
 
     def save(self) -> dict[str, np.ndarray]:
@@ -88,6 +89,7 @@ class SeriesSink:
         row = dict(m.values)
         row["stage"] = stage_index
         row["measure_stress"] = m.measure_stress
+        row.update(getattr(m, "arrays", {}))  # layer diagnostics (a bare measurement may have none)
         self.writer.append_series(row)
         step = run.sim.state.step
         # Records fall on stage-relative multiples of record_every, so test for a
@@ -129,7 +131,8 @@ class SeriesSink:
         displacement = snap.position - start if start is not None and len(start) == len(snap.position) \
             else np.zeros_like(snap.position)
         top = snap.facet_point[CAP_TOP]
-        self.writer.write_snapshot(step, {
+        grips = {"grip_position": snap.grip_position, "grip_radius": snap.grip_radius} if len(snap.grip_radius) else {}
+        self.writer.write_snapshot(step, {**grips,
             "position": snap.position, "radius": snap.radius, "velocity": snap.velocity,
             "angular_velocity": snap.spin, "displacement": displacement,
             "ring_position": snap.ring_position,
