@@ -382,8 +382,9 @@ def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
     ridges (hold), or back to its face (release), the grips staying where they are.
 
     While expanding, a ball that slipped between grips would grow there and be wedged, overlapped,
-    against immovable grips and the plane; with the plane in front the balls grow clear of them, and
-    settle onto and between them once the plane is back (tdem.boundaries.CapGrips, grip_shift).
+    against immovable grips and the plane; with the plane in front the balls grow clear of them.
+    Released once the packing is made, the generate stage's servo then seats the grips in the
+    specimen (tdem.boundaries.CapGrips, grip_shift).
     """
     grips = sim.model.grips
     if grips is None:
@@ -397,8 +398,11 @@ def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
     sim.state.facet_point.from_numpy(points)
 
 
-# Generate stage phases: expanding (increments, then relaxing overlaps), the friction loop, done.
-EXPAND, LOOP, DONE = 0, 1, 2
+# Generate stage phases: expanding (increments, then relaxing overlaps), the friction loop, seating
+# the caps' grips (only with glued or ridged caps), done.
+EXPAND, LOOP, DONE, SEAT = 0, 1, 2, 3
+# Seating ends when the top cap's stress is back within this fraction of the stage's servo stress.
+SEAT_TOLERANCE = 0.1
 
 
 class GenerateStage(Stage):
@@ -421,6 +425,7 @@ class GenerateStage(Stage):
         # The top cap holds a small stress instead of a fixed mould height, so
         # the locked-in overlaps of a jammed expansion can relax.
         self.servo = Servo(run.config.servo)
+        self.gripped = run.sim.model.grips is not None
         hold_planes_before_grips(run.sim, hold=True)
         self.done_increments = 0
         self.last_increment = run.sim.state.step
@@ -441,7 +446,7 @@ class GenerateStage(Stage):
     def steps_until_update(self, run: Run) -> int:
         every = run.config.servo.every
         to_servo = every - self.taken(run) % every
-        if self.phase == LOOP:
+        if self.phase in (LOOP, SEAT):
             check = self.config.check_every
             return max(1, min(to_servo, check - (run.sim.state.step - self.loop_start) % check))
         to_increment = self.config.cycles - (run.sim.state.step - self.last_increment)
@@ -451,6 +456,9 @@ class GenerateStage(Stage):
         self.servo.update(run, self.config.stress)
         if self.phase == LOOP:
             self._loop(run)
+            return
+        if self.phase == SEAT:
+            self._seat(run)
             return
         if run.sim.state.step - self.last_increment < self.config.cycles:
             return
@@ -468,7 +476,28 @@ class GenerateStage(Stage):
                 self.phase = LOOP
                 self.loop_start = run.sim.state.step
             else:
-                self.phase = DONE
+                self._packed(run)
+
+    def _packed(self, run: Run) -> None:
+        """The packing is made: done, or (gripped caps) release the planes onto the grips and seat them."""
+        if run.sim.model.grips is None:
+            self.phase = DONE
+            return
+        hold_planes_before_grips(run.sim, hold=False)
+        self.phase = SEAT
+        self.loop_start = run.sim.state.step
+        self.ratio = math.inf
+
+    def _seat(self, run: Run) -> None:
+        """With the planes back at the faces, the servo presses the top cap's grips into the specimen
+        until its stress is back at the stage's servo stress and the specimen is in equilibrium."""
+        cfg = self.config
+        if (run.sim.state.step - self.loop_start) % cfg.check_every:
+            return
+        self.ratio = run.sim.unbalanced_force_ratio()
+        self.improved(run, "seat_unbalanced_ratio", self.ratio)
+        if self.ratio < cfg.equilibrium_ratio and abs(self.servo.stress - cfg.stress) <= SEAT_TOLERANCE * cfg.stress:
+            self.phase = DONE
 
     def _loop(self, run: Run) -> None:
         """At one preparation friction: cycle until the unbalanced ratio is below equilibrium_ratio;
@@ -483,7 +512,7 @@ class GenerateStage(Stage):
         self.porosity = specimen_porosity(run, cfg.porosity_region)
         target, tolerance = cfg.target_porosity, cfg.porosity_tolerance
         if abs(self.porosity - target) <= tolerance and max_overlap_ratio(run.sim) < cfg.overlap_tolerance:
-            self.phase = DONE
+            self._packed(run)
         elif self.porosity < target - tolerance:
             advice = ("raise fric_prep (the preparation friction): it packs denser than the target"
                       if self.friction_step == 0 else
@@ -517,7 +546,6 @@ class GenerateStage(Stage):
     def finish(self, run: Run) -> None:
         run.sim.set_friction(self.working_params)
         run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
-        hold_planes_before_grips(run.sim, hold=False)
 
     def stop_condition(self) -> str:
         cfg = self.config
@@ -527,12 +555,17 @@ class GenerateStage(Stage):
             text += (f", then at a porosity within {cfg.porosity_tolerance:g} of {cfg.target_porosity:g} in the "
                      f"{cfg.porosity_region} (friction steps of x{cfg.friction_step_factor:g}, at most "
                      f"{cfg.friction_steps})")
+        if getattr(self, "gripped", False):
+            text += (f"; then (gripped caps) until the top cap is back within {SEAT_TOLERANCE:.0%} of "
+                     f"{cfg.stress / 1e3:g} kPa on its grips at an unbalanced ratio below {cfg.equilibrium_ratio:g}")
         return text
 
     def progress(self, run: Run) -> str:
         text = (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
                 f"top cap {self.servo.stress / 1e3:.1f} kPa (servo target {self.config.stress / 1e3:.1f} kPa)")
-        if self.phase != EXPAND and self.config.target_porosity:
+        if self.phase == SEAT:
+            text += f", seating the caps' grips (unbalanced ratio {self.ratio:.3g})"
+        elif self.phase != EXPAND and self.config.target_porosity:
             text += (f", friction step {self.friction_step} (ball-ball {self.prep_params[BALL_BALL, laws.FRIC]:.3g}), "
                      f"unbalanced ratio {self.ratio:.3g}, porosity {self.porosity:.4f} "
                      f"(target {self.config.target_porosity:g})")

@@ -110,10 +110,11 @@ class GripLog:
         caps = run.sim.state.facet_point.to_numpy()
         # While generating, the plane stands in front of the grips (the control's grip_shift).
         shift = run.sim.control.grip_shift
-        if run.stage_names[stage_index] == "generate" and run.sim.state.step > 0:
+        if run.stage_names[stage_index] == "generate" and run.stages[0].phase == stages.EXPAND \
+                and run.sim.state.step > 0:
             np.testing.assert_allclose(shift[:2, 2], [-m.grips.thickness[0], m.grips.thickness[1]], rtol=1e-12)
         elif run.stage_names[stage_index] != "generate":
-            assert not shift.any()
+            assert not shift.any()  # released once the packing was made, before the grips were seated
         expected = caps[m.grips.cap] + shift[m.grips.cap] + m.grips.offset
         self.error = max(self.error, float(np.abs(position - expected).max()))
         self.caps.append(caps[:2].copy())
@@ -140,12 +141,15 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
         def stage_done(self, run, stage_index):
             if stage_index == 0:
                 generated["grips"] = run.sim.state.position.to_numpy()[m.grip_start:]
+                generated["cap_stress"] = stages.cap_state(run)[0]
 
     stages.run_stages(run, stage_list, monitor=AfterGenerate())
     # Holding the plane in front and releasing it never moved the bottom grips (that cap stands still
     # in generation; the top's rode its servo).
     bottom = m.grips.cap == CAP_BOTTOM
     np.testing.assert_allclose(generated["grips"][bottom], start[bottom], rtol=0, atol=1e-17)
+    # Generation ends with the top cap seated on its grips at the stage's servo stress.
+    assert abs(generated["cap_stress"] - cfg.stages[0].stress) <= stages.SEAT_TOLERANCE * cfg.stages[0].stress
     # The caps moved (the top up and down on its servo, the bottom along x in shear) ...
     caps = np.array(log.caps)
     assert np.ptp(caps[:, CAP_TOP, 2]) > 0.1e-3 and caps[-1, CAP_BOTTOM, 0] > 0.009 * 8e-3
@@ -201,9 +205,18 @@ def test_a_glued_run_stopped_while_generating_resumes_bit_for_bit():
         stage_list = stages.build_stages(cfg)
         return stages.Run(sim=sim, sinks=[], stage_names=("generate",), config=cfg, specimen=spec), stage_list
 
+    class Expanding(stages.Monitor):
+        last = 0
+
+        def poll(self, run):
+            if run.stages[0].phase == stages.EXPAND:
+                self.last = run.sim.state.step
+
     reference, stage_list = build()
-    stages.run_stages(reference, stage_list)
-    stop = StopAt(reference.sim.state.step // 2)
+    expanding = Expanding()
+    stages.run_stages(reference, stage_list, monitor=expanding)
+    assert stage_list[0].phase == stages.DONE
+    stop = StopAt(expanding.last // 2)
     stopped, stage_list = build()
     with pytest.raises(KeyboardInterrupt):
         stages.run_stages(stopped, stage_list, monitor=stop)
