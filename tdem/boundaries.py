@@ -17,7 +17,7 @@ gathered (deterministically, through the reverse contact list) into the ring
 resultant, which drives the ring's x-y motion with the same local damping as
 the balls; the pebbles then follow the ring rigidly.
 
-Servo (pfc_formulas.md section 7): the top cap moves with
+Servo (README Formulas 7): the top cap moves with
 v = G (sigma_target - sigma), G = alpha A / (K N dt), K the summed normal
 stiffness of its contacts and N the steps between updates (the cap keeps the
 velocity that long, so the gain is divided by N to keep alpha's meaning).

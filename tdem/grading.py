@@ -71,7 +71,7 @@ class Grading:
         return replace(self, scale=scale)
 
 
-# Leighton Buzzard sand, fraction B (0.6-1.18 mm), paper.txt Fig. 5. We cannot
+# Leighton Buzzard sand, fraction B (0.6-1.18 mm), the paper's Fig. 5. We cannot
 # read the figure: this is an approximation with the published fraction-B
 # limits and a typical, fairly uniform curve between them.
 LEIGHTON_BUZZARD_B = Grading(

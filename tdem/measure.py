@@ -1,17 +1,17 @@
 """Measurement-sphere quantities (PFC `measure` logic) from plain numpy arrays.
 
 Pure functions: arrays in, arrays / frozen dataclasses out; no Taichi, no
-solver fields (design.md principle 7). SI units throughout.
+solver fields . SI units throughout.
 
-Sources: pfc_formulas.md section 5 ([MQ] PFC measure quantities; PFC 4
-porosity-corrected stress); paper.txt section 2 (five measurement balls of
+Sources: README Formulas 5 ([MQ] PFC measure quantities; PFC 4
+porosity-corrected stress); the paper's section 2 (five measurement balls of
 radius 0.35 H in the middle of the sample).
 
 Contact-array convention (same as the solver's contact list):
 
 - ball-ball contacts: ``contact_i``, ``contact_j`` (C,) int ball indices;
   ``contact_force`` (C, 3) float [N] is the force ON ball j, ball i receives
-  ``-contact_force`` (pfc_formulas.md notation: F_c acts on piece 2);
+  ``-contact_force`` (README Formulas notation: F_c acts on piece 2);
   ``contact_point`` (C, 3) float [m].
 - ball-wall contacts (cap facets, ring pebbles): ``wall_contact_ball`` (W,)
   int; ``wall_contact_force`` (W, 3) float [N] is the force ON the ball;
@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 #: Measurement-sphere radius as a fraction of the current specimen height
-#: (paper.txt section 2: "a radius equal to 0.35 times of sample height").
+#: (the paper's section 2: "a radius equal to 0.35 times of sample height").
 SPHERE_RADIUS_FACTOR = 0.35
 
 
@@ -40,7 +40,7 @@ class SphereMeasurement:
 
     Attributes:
         stress: (3, 3) float64 [Pa], symmetric, compression positive
-            (soil mechanics, design.md), PFC 4 porosity-corrected Love-Weber.
+            (soil mechanics, README Conventions), PFC 4 porosity-corrected Love-Weber.
         strain_rate: (3, 3) float64 [1/s], symmetric, tension positive
             (PFC convention); zeros when fewer than 4 balls are inside.
         porosity: float [-], 1 - solid volume / sphere volume.
@@ -82,7 +82,7 @@ def sphere_ball_volume(center, sphere_radius: float, position, radius) -> np.nda
     Exact: the full ball volume when the ball is inside, zero when it is
     outside, the sphere-ball lens (two spherical caps) when it is cut, and the
     sphere volume if a ball were to contain the whole sphere
-    (pfc_formulas.md section 5, V-bar_b of the porosity).
+    (README Formulas 5, V-bar_b of the porosity).
 
     Args:
         center: (3,) float [m] sphere centre.
@@ -116,7 +116,7 @@ def contact_overlap_volume(r1, r2, distance) -> np.ndarray:
 def _strain_rate(position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """Best-fit symmetric velocity gradient [1/s], tension positive.
 
-    pfc_formulas.md section 5: alpha = (sum v~ (x) x~)(sum x~ (x) x~)^-1 with
+    README Formulas 5: alpha = (sum v~ (x) x~)(sum x~ (x) x~)^-1 with
     fluctuations about the means; eps_dot = sym(alpha). Zeros for fewer than
     4 balls or a degenerate (coplanar) set, where alpha is not determined.
     """
@@ -139,7 +139,7 @@ def measure_sphere(center, sphere_radius: float, position, radius, velocity,
                    wall_contact_ball, wall_contact_force, wall_contact_point) -> SphereMeasurement:
     """Stress, strain rate, porosity and coordination number in one sphere.
 
-    PFC measure logic (pfc_formulas.md section 5; contact-array convention in
+    PFC measure logic (README Formulas 5; contact-array convention in
     the module docstring):
 
     - porosity n = 1 - V_mat / V_sphere with V_mat = sum of the exact ball
@@ -153,7 +153,7 @@ def measure_sphere(center, sphere_radius: float, position, radius, velocity,
       contact the branch x_c - x_p and the force on p are opposed, so the
       double sum is negative and the leading minus makes it positive: the
       tension-positive Love-Weber tensor is +(1-n)/sum V_p * sum, and the
-      minus here is the design.md flip to compression positive (PFC reports
+      minus here is the README Conventions flip to compression positive (PFC reports
       compression negative).
     - strain rate: least-squares velocity gradient of the balls with centroid
       inside, symmetrised, tension positive; zeros if fewer than 4 balls.
@@ -190,7 +190,7 @@ def measure_sphere(center, sphere_radius: float, position, radius, velocity,
     ball_count = int(inside.sum())
     sphere_volume = 4.0 / 3.0 * np.pi * sphere_radius ** 3
 
-    # Porosity (pfc_formulas.md section 5, [MQ]).
+    # Porosity (README Formulas 5, [MQ]).
     point_inside = np.linalg.norm(contact_point - center, axis=1) < sphere_radius
     pair_distance = np.linalg.norm(position[contact_j] - position[contact_i], axis=1)
     overlap = contact_overlap_volume(radius[contact_i], radius[contact_j], pair_distance)
@@ -198,7 +198,7 @@ def measure_sphere(center, sphere_radius: float, position, radius, velocity,
                     - overlap[point_inside].sum())
     porosity = float(1.0 - solid_volume / sphere_volume)
 
-    # Stress (pfc_formulas.md section 5, PFC 4): sum over balls inside of
+    # Stress (README Formulas 5, PFC 4): sum over balls inside of
     # branch (x_c - x_p) (x) force on p, each contact seen from each side.
     branch_force_sum = np.zeros((3, 3))
     on_i = inside[contact_i]
@@ -231,7 +231,7 @@ def measure_sphere(center, sphere_radius: float, position, radius, velocity,
 
 
 def measurement_sphere_radius(height: float) -> float:
-    """Measurement-sphere radius [m] = 0.35 * specimen height [m] (paper.txt section 2)."""
+    """Measurement-sphere radius [m] = 0.35 * specimen height [m] (the paper's section 2)."""
     return SPHERE_RADIUS_FACTOR * height
 
 
@@ -239,7 +239,7 @@ def five_sphere_centers(specimen_radius: float, height: float, z_bottom: float =
     """Centres of the paper's five measurement spheres.
 
     One sphere at the centre of the sample (x = y = 0, mid-height) and four
-    next to it along +x, -x, +y, -y (paper.txt section 2, Fig. 8), all of
+    next to it along +x, -x, +y, -y (the paper's section 2, Fig. 8), all of
     radius ``measurement_sphere_radius(height)`` = 0.35 H. The paper gives no
     spacing; we put the side centres at 0.7 H from the axis, i.e. touching but
     not overlapping the centre sphere. If that would push a side sphere past

@@ -109,7 +109,7 @@ def sphere_mass(radius: np.ndarray, density: np.ndarray) -> np.ndarray:
 
 
 def default_skin(radius: np.ndarray) -> float:
-    """0.2 x the smallest ball radius (0.18 mm for the paper's sand, cf. design.md)."""
+    """0.2 x the smallest ball radius (0.14 mm for the paper's smallest balls, 0.70 mm)."""
     return 0.2 * float(np.min(radius))
 
 
@@ -166,7 +166,7 @@ def critical_timestep(model: Model, scale: float = 1.0) -> float:
     """sqrt(m/k) of the smallest ball on the stiffest contact it can form [s], at ``1/scale`` times
     its initial radius (a specimen starts at a reduced radius: pass its initial scale).
 
-    Only the families the run can form count (pfc_formulas.md section 4,
+    Only the families the run can form count (README Formulas 4,
     kn = pi E r_min^2 / L): ball-ball between two of the smallest balls
     (pi E r / 2), ball-facet when there are planes (pi E r), ball-pebble when
     there are rings (pi E min(r, rp)^2 / (r + rp); a smooth ring face pi E r).

@@ -6,7 +6,7 @@ active flag) in the same slot. A rebuild writes a new row set and carries each
 pair's history across by pair key, so history survives rebuilds. The reverse
 list (for each particle, the slots where it is the partner) lets forces be
 gathered per particle without float atomics, so runs are bitwise repeatable
-(design.md principle 4).
+.
 
 Everything runs in parallel and still gives the same lists on every run:
 particles are counted into cells with integer atomics, the cell offsets come

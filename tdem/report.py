@@ -5,7 +5,7 @@ read-only without HDF5 file locking so that a run still in progress can be
 reported (the writer flushes after every record). The figures are drawn by
 ``tdem.figures`` from the same ``RunData``.
 
-Conventions are those of design.md: strains are fractions here and in
+Conventions are the README's: strains are fractions here and in
 ``summary.json`` (``--at`` takes percent on the command line), stresses in Pa,
 angles in degrees only in names ending ``_deg``.
 """

@@ -1,4 +1,4 @@
-"""The one place Taichi is initialised (design.md principle 2).
+"""The one place Taichi is initialised .
 
 `init` is idempotent for the same arch so that tests, the CLI and tools can all
 call it; asking for a different arch after the first call is an error, because

@@ -2,7 +2,7 @@
 
 Scenes are TOML text (the engine's only input), so each test drives the same
 path as a user: config.load_text -> simulation.from_config -> sim.step.
-The physics helpers restate pfc_formulas.md sections 1-2 independently of
+The physics helpers restate README Formulas 1-2 independently of
 tdem.laws so that the tests do not reuse the code they check.
 """
 
@@ -100,7 +100,7 @@ def ball_floor_toml(radius, height, velocity=(0.0, 0.0, 0.0), angular_velocity=(
                       ball_facet=ball_facet, gravity=gravity, dt=dt, **kw)
 
 
-# --- closed forms (pfc_formulas.md sections 1-2) -----------------------------
+# --- closed forms (README Formulas 1-2) -----------------------------
 
 def sphere_mass(radius, density=DENSITY):
     return 4.0 / 3.0 * math.pi * np.asarray(radius, float) ** 3 * density

@@ -6,7 +6,7 @@ polydisperse balls with random velocities falling into a pile inside a box of
 friction, rolling resistance, dashpots, local damping, ~100 neighbour
 rebuilds; at the export (step 1000) ~125 ball-ball and ~45 ball-facet
 contacts are active. Equality is exact (np.array_equal), not approximate:
-the engine gathers forces in a fixed order (design.md principle 4).
+the engine gathers forces in a fixed order .
 """
 
 import subprocess

@@ -1,7 +1,7 @@
 """`Frame`: the plain-numpy picture of one output step that every sink consumes.
 
 Sinks (PNG frames, rerun logger) read only a `Frame`, never solver fields
-(design.md principle 7), so they can be tested with synthetic data and driven
+, so they can be tested with synthetic data and driven
 offline from `results.h5`.
 """
 

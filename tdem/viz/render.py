@@ -1,7 +1,7 @@
 """Headless software renderer in Taichi: shaded spheres and force capsules to PNG.
 
-Needs no display, GPU or system package (reference notes, rerun_and_rendering.md
-section 2(ii)). One frame is three passes over Taichi ndarrays:
+Needs no display, GPU or system package: Taichi kernels on any arch, then a
+PNG written by imageio. One frame is three passes over Taichi ndarrays:
 
 1. spheres are splatted over their exact screen bounding boxes, each pixel
    ray-traced against the sphere for the exact front-surface depth;

@@ -1,6 +1,6 @@
 """`RerunLogger`: a sink that logs `Frame`s to a Rerun recording (rerun-sdk 0.41).
 
-Follows the measured recipe in reference/rerun_and_rendering.md section 1:
+Three modes, each also keeping the recording in a file:
 
 - "save": write `run_dir/tdem.rrd` only (headless runs).
 - "serve": host a gRPC server in this process (`GrpcServerSink`) that a viewer
