@@ -14,10 +14,11 @@ ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")
 _active_arch: str | None = None
 
 
-def init(arch: str = "cpu", *, threads: int | None = None) -> str:
+def init(arch: str = "cpu", *, threads: int | None = None, profile: bool = False) -> str:
     """Initialise Taichi once; return the arch name in use.
 
     threads: CPU worker threads (default: all cores).
+    profile: turn on Taichi's kernel profiler (tools/bench.py --profile).
     """
     global _active_arch
     if arch not in ARCHES:
@@ -30,6 +31,8 @@ def init(arch: str = "cpu", *, threads: int | None = None) -> str:
     # f64 throughout: DEM overlaps are ~1e-6 of positions, and bitwise
     # determinism is easier to reason about without mixed precision.
     options = {"cpu_max_num_threads": threads} if threads else {}
+    if profile:
+        options["kernel_profiler"] = True
     ti.init(arch=ti_arch, default_fp=ti.f64, default_ip=ti.i32, random_seed=0,
             log_level=ti.WARN, offline_cache=True, **options)
     _active_arch = arch

@@ -13,6 +13,7 @@ speed), never more than MAX_CHECK_INTERVAL.
 """
 
 
+import inspect
 import math
 
 import numpy as np
@@ -29,48 +30,107 @@ MAX_CHECK_INTERVAL = 20
 vec3 = ti.math.vec3
 
 
-@ti.kernel
-def step_kernel(law_key: ti.template(), ring_kind: ti.template(), pv: V2, ps: F2, motion: F1, count: I1, sv: V3,
-                si: I3, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
-                pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1, grip_load: V2,
-                params: F2,
-                control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
-                grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
-                dt: ti.f64):
-    """One time step of the whole model: contacts, gather and integration, boundary motion.
+def _step_kernel(law_key: str, ring_kind: int):
+    """The step kernel for one law key and ring kind (compile-time choices closed over, not template
+    arguments: a compute graph takes only ndarrays and scalars)."""
 
-    law_key: tdem.laws.family_laws key; ring_kind: index into boundaries.RING_KINDS.
-    Stepping is launched through Simulation.launch_step, which unpacks model, state and control.
-    """
-    for i in range(ball_count):
-        xi = pv[X, i]
-        vi = pv[VEL, i]
-        wi = pv[W, i]
-        ri = ps[RADIUS, i]
-        mi = ps[MASS, i]
-        force = vec3(0.0)
-        torque = vec3(0.0)
-        contacts.listed_contacts(law_key, params, pv, ps, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
-                                 ri, mi, force, torque)
-        boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, facet_velocity, facet_count, dt, i, xi, vi,
-                                        wi, ri, mi, force, torque)
+    @ti.kernel
+    def step_kernel(pv: V2, ps: F2, motion: F1, count: I1, sv: V3,
+                    si: I3, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
+                    pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1, grip_load: V2,
+                    params: F2,
+                    control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
+                    grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
+                    dt: ti.f64):
+        """One time step of the whole model: contacts, gather and integration, boundary motion.
+
+        Stepping is launched through Simulation.launch_step (or StepGraph), which unpacks model, state
+        and control.
+        """
+        for i in range(ball_count):
+            xi = pv[X, i]
+            vi = pv[VEL, i]
+            wi = pv[W, i]
+            ri = ps[RADIUS, i]
+            mi = ps[MASS, i]
+            force = vec3(0.0)
+            torque = vec3(0.0)
+            contacts.listed_contacts(law_key, params, pv, ps, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
+                                     ri, mi, force, torque)
+            boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, facet_velocity, facet_count, dt, i, xi, vi,
+                                            wi, ri, mi, force, torque)
+            if ti.static(ring_kind == boundaries.SmoothRings.kind):
+                boundaries.SmoothRings.ball_contacts(law_key, params, rv, bv, bi, ring_mass, ring_count, ring_height,
+                                                     ring_radius, dt, i, xi, vi, wi, ri, mi, force, torque)
+            pv[BALL_FORCE, i] = force
+            pv[BALL_TORQUE, i] = torque
+        # Control values are read inside the loops that use them: a kernel-scope local
+        # computed from an ndarray between two loops does not reach the second loop on
+        # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
+        integrate.gather_and_integrate(pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
+        boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
+        boundaries.CapGrips.advance(pv, ps, sv, si, rev, fg, facet_velocity, grip_shift, grip_offset, grip_cap,
+                                    grip_load, motion, grip_start, grip_count, facet_count)
+        if ti.static(ring_kind == boundaries.PebbleRings.kind):
+            boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
+                                           pebbles_per_ring, control, alpha, dt)
         if ti.static(ring_kind == boundaries.SmoothRings.kind):
-            boundaries.SmoothRings.ball_contacts(law_key, params, rv, bv, bi, ring_mass, ring_count, ring_height,
-                                                 ring_radius, dt, i, xi, vi, wi, ri, mi, force, torque)
-        pv[BALL_FORCE, i] = force
-        pv[BALL_TORQUE, i] = torque
-    # Control values are read inside the loops that use them: a kernel-scope local
-    # computed from an ndarray between two loops does not reach the second loop on
-    # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
-    integrate.gather_and_integrate(pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
-    boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
-    boundaries.CapGrips.advance(pv, ps, sv, si, rev, fg, facet_velocity, grip_shift, grip_offset, grip_cap,
-                                grip_load, motion, grip_start, grip_count, facet_count)
-    if ti.static(ring_kind == boundaries.PebbleRings.kind):
-        boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
-                                       pebbles_per_ring, control, alpha, dt)
-    if ti.static(ring_kind == boundaries.SmoothRings.kind):
-        boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, alpha, dt)
+            boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, alpha, dt)
+
+    return step_kernel
+
+
+_STEP_KERNELS: dict = {}
+
+
+def step_kernel(law_key: str, ring_kind: int):
+    """The step kernel of a law key (tdem.laws.family_laws) and a ring kind (boundaries.RING_KINDS),
+    built once per process."""
+    key = (law_key, ring_kind)
+    if key not in _STEP_KERNELS:
+        _STEP_KERNELS[key] = _step_kernel(law_key, ring_kind)
+    return _STEP_KERNELS[key]
+
+
+class StepGraphs:
+    """Compute graphs of 1, 2, 4, ... MAX_CHECK_INTERVAL-rounded-down step launches of one step kernel.
+
+    A direct launch of the step kernel costs its Python-side argument handling, about 10-20 us for
+    each of its ~35 arguments on this project's 2-core machine, more than the whole device time of
+    a 500-ball step; a graph's launches are made in C++. ``run(args, n)`` advances n steps as a sum
+    of powers of two, each one graph run.
+    """
+
+    def __init__(self, kernel):
+        parameters = inspect.signature(kernel).parameters
+        self.names = tuple(parameters)
+        symbols = []
+        for name, parameter in parameters.items():
+            kind = parameter.annotation
+            if isinstance(kind, ti.types.ndarray_type.NdarrayType):
+                symbols.append(ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, dtype=kind.dtype, ndim=kind.ndim))
+            else:
+                symbols.append(ti.graph.Arg(ti.graph.ArgKind.SCALAR, name, dtype=kind))
+        self.graphs = {}
+        size = 1
+        while size <= MAX_CHECK_INTERVAL:
+            builder = ti.graph.GraphBuilder()
+            for _ in range(size):
+                builder.dispatch(kernel, *symbols)
+            self.graphs[size] = builder.compile()
+            size *= 2
+
+    def run(self, args: tuple, steps: int) -> None:
+        named = dict(zip(self.names, args))
+        size = max(self.graphs)
+        while steps > 0:
+            while size > steps:
+                size //= 2
+            self.graphs[size].run(named)
+            steps -= size
+
+
+_STEP_GRAPHS: dict = {}
 
 
 class Simulation:
@@ -116,27 +176,41 @@ class Simulation:
         s.motion.fill(0.0)
 
     def step(self, count: int = 1) -> None:
-        """Advance ``count`` steps."""
+        """Advance ``count`` steps: between neighbour checks, as graph runs of the step kernel."""
         s = self.state
-        for _ in range(count):
+        while count > 0:
             if s.steps_to_check <= 0 or s.needs_rebuild:
                 self._check_neighbors()
-            self.launch_step()
-            s.steps_to_check -= 1
-            s.step += 1
+            steps = min(count, s.steps_to_check)
+            self._graphs().run(self._step_args(), steps)
+            s.steps_to_check -= steps
+            s.step += steps
+            count -= steps
 
-    def launch_step(self) -> None:
-        """One launch of the step kernel with the current lists (the thin launcher: model, state and
-        control unpacked into the kernel's arguments; what tools/bench.py times)."""
+    def _kernel(self):
+        return step_kernel(self.model.law_key, self.state.rings.kind)
+
+    def _graphs(self) -> StepGraphs:
+        key = (self.model.law_key, self.state.rings.kind)
+        if key not in _STEP_GRAPHS:
+            _STEP_GRAPHS[key] = StepGraphs(self._kernel())
+        return _STEP_GRAPHS[key]
+
+    def _step_args(self) -> tuple:
+        """The step kernel's arguments: model, state and control unpacked (the thin launcher's one list)."""
         m, s, c = self.model, self.state, self.control
         planes, rings, slots = s.planes, s.rings, s.slots
         ring_count, per_ring, height, inner = self._ring_scalars
-        step_kernel(m.law_key, rings.kind, s.pv, s.ps, s.motion, slots.count, slots.sv, slots.si, s.reverse.rev,
-                    planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
-                    m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap, s.grips.load,
-                    c.params, c.values,
-                    m.ball_count, m.facet_count, ring_count, per_ring, m.grip_start, m.grip_count, height, inner,
-                    m.local_damping, m.dt)
+        return (s.pv, s.ps, s.motion, slots.count, slots.sv, slots.si, s.reverse.rev,
+                planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
+                m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap, s.grips.load,
+                c.params, c.values,
+                m.ball_count, m.facet_count, ring_count, per_ring, m.grip_start, m.grip_count, height, inner,
+                m.local_damping, m.dt)
+
+    def launch_step(self) -> None:
+        """One direct launch of the step kernel with the current lists (no neighbour check)."""
+        self._kernel()(*self._step_args())
 
     def scale_ball_radii(self, factor: float) -> None:
         """Grow (or shrink) every ball by ``factor`` and zero velocities (radius expansion)."""

@@ -1,9 +1,11 @@
 """Device storage: a few packed Taichi ndarrays instead of one array per quantity.
 
-A kernel launch on the CPU backend costs about 7 us for every ndarray
-argument (Taichi checks and sets each one from Python), and a vector-valued
-scalar argument about 30 us, so the solver packs related quantities into one
-ndarray and passes control values through a small f64 array. Particle
+A direct kernel launch costs Taichi's Python-side handling of every
+argument (about 10-20 us for each ndarray on this project's 2-core machine;
+a vector-valued scalar argument more), so the solver packs related
+quantities into one ndarray, passes control values through a small f64
+array, and launches its step kernel through compute graphs
+(tdem.simulation.StepGraphs), whose launches are made in C++. Particle
 arrays are quantity-major (``pv[X, i]`` is particle i's position: the
 positions of neighbouring particles, which the contact loop reads, sit
 together); slot and contact arrays are slot-major (``sv[i, k, FORCE]``: what

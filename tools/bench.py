@@ -59,13 +59,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--chunks", type=int, default=10, help="timed chunks; the median and the best are reported")
+    parser.add_argument("--profile", action="store_true",
+                        help="also print Taichi's kernel profiler table for the timed steps (device time per task)")
     args = parser.parse_args()
 
     from tdem import config, generate, runtime
     from tdem.model import build_model
     from tdem.simulation import make_simulation
 
-    runtime.init(args.arch, threads=args.threads)
+    runtime.init(args.arch, threads=args.threads, profile=args.profile)
     import taichi as ti
 
     rng = np.random.default_rng(args.seed)
@@ -103,6 +105,8 @@ def main() -> None:
     chunks = max(1, args.chunks)
     per_chunk = max(1, args.steps // chunks)
     chunk_s = []
+    if args.profile:
+        ti.profiler.clear_kernel_profiler_info()
     for _ in range(chunks):
         ti.sync()
         t0 = time.perf_counter()
@@ -113,6 +117,8 @@ def main() -> None:
     best = min(chunk_s) * chunks
     args.steps = per_chunk * chunks
     rebuilds = sim.search.rebuild_count - rebuilds0
+    if args.profile:
+        ti.profiler.print_kernel_profiler_info("count")
 
     # Per-kernel cost, timed one launch at a time (includes launch overhead).
     reps = 50
@@ -139,7 +145,8 @@ def main() -> None:
     print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s")
     print(f"per step {step_ms:.3f} ms (median of {chunks} chunks; best {best / args.steps * 1e3:.3f} ms) over "
           f"{args.steps} steps, {rebuilds} rebuilds")
-    print(f"  step kernel (one launch: contacts, gather, integration, boundaries) {kernel_ms:.3f} ms, "
+    print(f"  one direct launch of the step kernel (Python argument handling included; steps run as graph "
+          f"launches) {kernel_ms:.3f} ms, "
           f"one rebuild {rebuild_ms:.3f} ms (amortised {rebuild_ms * rebuilds / args.steps:.3f} ms/step)")
     device_mb = sim.device_bytes() / 2**20
     print(f"solver arrays: {device_mb:.1f} MB ({device_mb / n * 1e6 / 1024:.2f} GB per million balls); "
