@@ -13,13 +13,13 @@ speed), never more than MAX_CHECK_INTERVAL.
 """
 
 
-import inspect
 import math
 
 import numpy as np
 import taichi as ti
 
 from . import boundaries, contacts, integrate, neighbors
+from .launch import launcher, read, read_vector
 from .config import Config
 from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, I3, MASS, RADIUS, V1, V2, V3, W, X
 from .storage import V as VEL
@@ -93,40 +93,23 @@ def step_kernel(law_key: str, ring_kind: int):
 
 
 class StepGraphs:
-    """Compute graphs of 1, 2, 4, ... MAX_CHECK_INTERVAL-rounded-down step launches of one step kernel.
-
-    A direct launch of the step kernel costs its Python-side argument handling, about 10-20 us for
-    each of its ~35 arguments on this project's 2-core machine, more than the whole device time of
-    a 500-ball step; a graph's launches are made in C++. ``run(args, n)`` advances n steps as a sum
-    of powers of two, each one graph run.
-    """
+    """The step kernel as compute graphs of 1, 2, 4, ... up to MAX_CHECK_INTERVAL launches
+    (tdem.launch: a direct launch spends 10-20 us of Python on each of its ~35 arguments here).
+    ``run(args, n)`` advances n steps as a sum of powers of two, one graph run each."""
 
     def __init__(self, kernel):
-        parameters = inspect.signature(kernel).parameters
-        self.names = tuple(parameters)
-        symbols = []
-        for name, parameter in parameters.items():
-            kind = parameter.annotation
-            if isinstance(kind, ti.types.ndarray_type.NdarrayType):
-                symbols.append(ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, dtype=kind.dtype, ndim=kind.ndim))
-            else:
-                symbols.append(ti.graph.Arg(ti.graph.ArgKind.SCALAR, name, dtype=kind))
         self.graphs = {}
         size = 1
         while size <= MAX_CHECK_INTERVAL:
-            builder = ti.graph.GraphBuilder()
-            for _ in range(size):
-                builder.dispatch(kernel, *symbols)
-            self.graphs[size] = builder.compile()
+            self.graphs[size] = launcher(kernel, size)
             size *= 2
 
     def run(self, args: tuple, steps: int) -> None:
-        named = dict(zip(self.names, args))
         size = max(self.graphs)
         while steps > 0:
             while size > steps:
                 size //= 2
-            self.graphs[size].run(named)
+            self.graphs[size](*args)
             steps -= size
 
 
@@ -160,7 +143,7 @@ class Simulation:
 
     def _check_neighbors(self) -> None:
         s, m = self.state, self.model
-        displacement, speed = s.motion.to_numpy()
+        displacement, speed = read(s.motion, 0), read(s.motion, 1)
         if not (math.isfinite(displacement) and math.isfinite(speed)):
             raise FloatingPointError("particle positions or velocities are not finite")
         if s.needs_rebuild or displacement > 0.5 * m.skin:
@@ -173,7 +156,8 @@ class Simulation:
             per_step = 2.0 * speed * m.dt
             steps = MAX_CHECK_INTERVAL if per_step <= 0.0 else int(0.25 * margin / per_step)
             s.steps_to_check = max(1, min(MAX_CHECK_INTERVAL, steps))
-        s.motion.fill(0.0)
+        s.motion[0] = 0.0  # two element writes: cheaper than a fill kernel launched from Python
+        s.motion[1] = 0.0
 
     def step(self, count: int = 1) -> None:
         """Advance ``count`` steps: between neighbour checks, as graph runs of the step kernel."""
@@ -248,13 +232,17 @@ class Simulation:
             load = load + self.state.grips.load.to_numpy()[:f, 0]
         return load
 
+    def facet_point(self, index: int) -> np.ndarray:
+        """(3,) current point of facet ``index`` [m] (one element read, no kernel launch)."""
+        return read_vector(self.state.planes.fg, index, boundaries.POINT)
+
     def cap_state(self, cap: int, other_cap: int, emod: float) -> tuple[float, float, float]:
         """(z load of the balls on facet ``cap`` [N], summed normal stiffness pi E r of its contacts [N/m],
         z distance from ``other_cap`` [m]) in one launch and one read-back."""
         planes = self.state.planes
-        boundaries.cap_state(planes.fv, planes.fa, planes.fg, self.state.ps, self.model.ball_count, cap, other_cap,
-                             emod, planes.block_load, self._servo_out)
-        load, stiffness, height = self._servo_out.to_numpy()
+        launcher(boundaries.cap_state)(planes.fv, planes.fa, planes.fg, self.state.ps, self.model.ball_count, cap,
+                                       other_cap, emod, planes.block_load, self._servo_out)
+        load, stiffness, height = (read(self._servo_out, k) for k in range(3))
         if self.model.grip_count:  # the cap's glued balls or ridges carry part of its load
             grip_force, (geometric, _, _) = self.state.grips.load.to_numpy()[cap]
             load += grip_force[2]  # the force on the grips is the force on the cap

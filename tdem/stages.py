@@ -787,7 +787,7 @@ class ShearStage(Stage):
             self.servo.update(run, self.target)
         else:
             self.servo.stress, self.servo.height, _ = cap_state(run)
-        bottom = run.sim.state.facet_point.to_numpy()[CAP_BOTTOM]
+        bottom = run.sim.facet_point(CAP_BOTTOM)
         self.strain = float((bottom - run.shear_start) @ self.along / self.servo.height)
         self._set_cap_velocity(run)
 

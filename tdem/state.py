@@ -12,6 +12,7 @@ import taichi as ti
 
 from . import laws, storage
 from .boundaries import boundaries_for
+from .launch import launcher, set_vector
 from .storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X, View,
                      scalars, vectors)
 from .model import Model
@@ -131,11 +132,13 @@ class Control:
 
     def set_grip_shift(self, index: int, shift: np.ndarray) -> None:
         self.grip_shift[index] = shift
-        self.grip_shift_d[index] = self.grip_shift[index].tolist()
+        launcher(set_vector)(self.grip_shift_d, index, *self.grip_shift[index].tolist())
 
     def set_facet_velocity(self, index: int, velocity: np.ndarray) -> None:
+        """Facet ``index`` translates at ``velocity`` [m/s] from the next step (the servo writes it every
+        few steps: one graph launch, no Python-side element writes)."""
         self.facet_velocity[index] = velocity
-        self.facet_velocity_d[index] = self.facet_velocity[index].tolist()
+        launcher(set_vector)(self.facet_velocity_d, index, *self.facet_velocity[index].tolist())
 
     @property
     def gravity(self) -> tuple[float, float, float]:
