@@ -2,8 +2,10 @@
 
 Each ball i owns a row of slots holding partners q > i (balls or pebbles)
 within r_i + r_q + skin, with the pair's history (shear force, rolling moment,
-active flag) in the same slot. A rebuild writes a new row set and carries each
-pair's history across by pair key, so history survives rebuilds. The reverse
+active flag) in the same slot. A rebuild first copies each row's partners and
+history into a HistoryStash (half a slot set: no loads), then rewrites the
+rows in place and carries each pair's history across by pair key, so history
+survives rebuilds. The reverse
 list (for each particle, the slots where it is the partner) lets forces be
 gathered per particle without float atomics, so runs are bitwise repeatable
 .
@@ -23,6 +25,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from .launch import read
 from .storage import RADIUS, F1, F2, I1, I2, I3, V2, V3, X, View, scalars, vectors
 
 vec3 = ti.math.vec3
@@ -59,10 +62,36 @@ class ContactSlots:
         self.partner, self.active = View(self.si, PARTNER), View(self.si, ACTIVE)
 
     def live(self) -> np.ndarray:
-        """(B, S) bool: listed (k < count) and in contact. Entries past a row's count are left over
-        from an earlier list (the slot sets are reused) and are not part of the state."""
+        """(B, S) bool: listed (k < count) and in contact. Entries past a row's count are zero
+        (build_rows clears them)."""
         listed = self.count.to_numpy()[: self.ball_count, None] > np.arange(self.slots)
         return listed & (self.active.to_numpy()[: self.ball_count] == 1)
+
+
+class HistoryStash:
+    """What a rebuild carries from the list it replaces: count (B,), hv (B, S, 2) vec3 [SHEAR, ROLL],
+    hi (B, S, 2) i32 [PARTNER, ACTIVE] (the same last indices as ContactSlots, without the loads)."""
+
+    def __init__(self, ball_count: int, slots: int):
+        self.slots = slots
+        self.count = scalars(ti.i32, ball_count)
+        self.hv = vectors(ball_count, slots, 2)
+        self.hi = scalars(ti.i32, ball_count, slots, 2)
+
+    def arrays(self) -> list:
+        return [self.count, self.hv, self.hi]
+
+
+@ti.kernel
+def stash_history(count: I1, sv: V3, si: I3, ball_count: ti.i32, stash_count: I1, hv: V3, hi: I3):
+    """Copy each row's listed partners, history and active flags into the stash."""
+    for i in range(ball_count):
+        stash_count[i] = count[i]
+        for k in range(count[i]):
+            hv[i, k, SHEAR] = sv[i, k, SHEAR]
+            hv[i, k, ROLL] = sv[i, k, ROLL]
+            hi[i, k, PARTNER] = si[i, k, PARTNER]
+            hi[i, k, ACTIVE] = si[i, k, ACTIVE]
 
 
 class ReverseList:
@@ -153,8 +182,9 @@ def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
                old_count: I1, old_sv: V3, old_si: I3, new_count: I1, new_sv: V3, new_si: I3, needed: I1):
     """Fill each ball's row with partners q > i within r_i + r_q + skin.
 
-    History is copied from the old row when the pair was already listed; the
-    slot load starts at zero (the contact kernel fills active slots).
+    History is copied from the old row (a HistoryStash: old_sv holds [SHEAR, ROLL])
+    when the pair was already listed; the slot load starts at zero (the contact
+    kernel fills active slots) and slots past the new count are cleared.
     needed[0] receives the largest row length asked for (overflow check).
     """
     slots = new_si.shape[1]
@@ -184,6 +214,11 @@ def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
                                     new_si[i, n, ACTIVE] = old_si[i, k, ACTIVE]
                         n += 1
         new_count[i] = ti.min(n, slots)
+        for k in range(ti.min(n, slots), slots):
+            for v in ti.static(range(4)):
+                new_sv[i, k, v] = vec3(0.0)
+            new_si[i, k, PARTNER] = 0
+            new_si[i, k, ACTIVE] = 0
         ti.atomic_max(most, n)
     needed[0] = most
 
@@ -231,7 +266,7 @@ class NeighborSearch:
         self._box = scalars(ti.f64, 6)
         self._needed = scalars(ti.i32, 1)
         self.grid: CellGrid | None = None
-        self._spare: ContactSlots | None = None  # the previous slot set, reused as the next target
+        self.stash: HistoryStash | None = None  # the list a rebuild replaces, its history only
         self.rebuild_count = 0
 
     def _layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
@@ -244,9 +279,10 @@ class NeighborSearch:
         dims = np.maximum(np.floor(extent / cell_size).astype(np.int64) + 1, 1)
         return box[:3], cell_size, dims
 
-    def rebuild(self, pv, ps, ball_count: int, old: ContactSlots,
+    def rebuild(self, pv, ps, ball_count: int, slots: ContactSlots,
                 reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
-        """Return a new slot set (history carried over) and its reverse list, growing as needed.
+        """Rebuild ``slots`` in place (history carried over) and its reverse list; return them, or
+        larger ones where they overflowed.
 
         pv, ps: the State's packed particle vectors and scalars (positions pv[X, :], radii ps[RADIUS, :]).
         """
@@ -259,19 +295,19 @@ class NeighborSearch:
         d = ti.math.ivec3(*dims.tolist())
         bin_particles(pv, self.particle_count, cell_count, o, cell_size, d, grid.cell_of, grid.cell_start,
                       grid.cell_fill, grid.block_offset, grid.cell_particles)
-        slots = old.slots
+        if self.stash is None or self.stash.slots != slots.slots:
+            self.stash = HistoryStash(ball_count, slots.slots)
+        stash = self.stash
+        stash_history(slots.count, slots.sv, slots.si, ball_count, stash.count, stash.hv, stash.hi)
         while True:
-            new = self._spare if self._spare is not None and self._spare.slots == slots \
-                else ContactSlots(ball_count, slots)
             build_rows(pv, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles,
-                       old.count, old.sv, old.si, new.count, new.sv, new.si, self._needed)
-            needed = int(self._needed.to_numpy()[0])
-            if needed <= slots:
+                       stash.count, stash.hv, stash.hi, slots.count, slots.sv, slots.si, self._needed)
+            needed = int(read(self._needed, 0))
+            if needed <= slots.slots:
                 break
-            slots = _grown(needed)
-        self._spare = old if old.slots == slots else None
+            slots = ContactSlots(ball_count, _grown(needed))  # the stash still holds the old list
         self.rebuild_count += 1
-        return new, self.reverse_for(new, reverse)
+        return slots, self.reverse_for(slots, reverse)
 
     def reverse_for(self, slots: ContactSlots, reverse: ReverseList) -> ReverseList:
         """Rebuild only the reverse list (after restoring slots from a checkpoint)."""
@@ -279,7 +315,7 @@ class NeighborSearch:
         while True:
             rev = reverse if capacity == reverse.capacity else ReverseList(self.particle_count, capacity)
             build_reverse(slots.count, slots.si, slots.ball_count, self.particle_count, rev.rev, self._needed)
-            needed = int(self._needed.to_numpy()[0])
+            needed = int(read(self._needed, 0))
             if needed <= capacity:
                 return rev
             capacity = _grown(needed)

@@ -258,8 +258,8 @@ class Simulation:
         grid = self.search.grid
         if grid is not None:
             arrays += [grid.cell_of, grid.cell_start, grid.cell_fill, grid.block_offset, grid.cell_particles]
-        if self.search._spare is not None:
-            arrays += [self.search._spare.count, self.search._spare.sv, self.search._spare.si]
+        if self.search.stash is not None:
+            arrays += self.search.stash.arrays()
         total = 0
         for a in arrays:
             components = 3 if isinstance(a, ti.lang.matrix.VectorNdarray) else 1
