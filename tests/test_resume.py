@@ -200,7 +200,10 @@ def test_a_second_signal_ends_at_once_and_damages_nothing(reference, tmp_path):
     out = tmp_path / "run"
     proc = start_from_consolidate(reference, out)
     watch = Watch(proc)
-    watch.until_shear(16.7)  # 1,000 of the shear's 6,000 steps
+    # 1,500 of the shear's 6,000 steps: past the rolling checkpoint at 1,000 (the progress line of
+    # step 1,000 itself is printed before that checkpoint is written, so waiting for it raced the
+    # writer and the second signal could end the run before any checkpoint existed)
+    watch.until_shear(25.0)
     proc.send_signal(signal.SIGTERM)
     time.sleep(0.002)
     proc.send_signal(signal.SIGTERM)
