@@ -7,6 +7,9 @@ Taichi invalidates every ndarray on re-initialisation.
 
 from __future__ import annotations
 
+import atexit
+import os
+
 import taichi as ti
 
 ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")
@@ -18,7 +21,8 @@ def init(arch: str = "cpu", *, threads: int | None = None, profile: bool = False
     """Initialise Taichi once; return the arch name in use.
 
     threads: CPU worker threads (default: all cores).
-    profile: turn on Taichi's kernel profiler (tools/bench.py --profile).
+    profile: turn on Taichi's kernel profiler (tools/bench.py --profile). The environment variable
+    TDEM_KERNEL_PROFILE=1 turns it on for any command and prints its table when the process exits.
     """
     global _active_arch
     if arch not in ARCHES:
@@ -31,11 +35,14 @@ def init(arch: str = "cpu", *, threads: int | None = None, profile: bool = False
     # f64 throughout: DEM overlaps are ~1e-6 of positions, and bitwise
     # determinism is easier to reason about without mixed precision.
     options = {"cpu_max_num_threads": threads} if threads else {}
-    if profile:
+    at_exit = os.environ.get("TDEM_KERNEL_PROFILE") == "1"
+    if profile or at_exit:
         options["kernel_profiler"] = True
     ti.init(arch=ti_arch, default_fp=ti.f64, default_ip=ti.i32, random_seed=0,
             log_level=ti.WARN, offline_cache=True, **options)
     _active_arch = arch
+    if at_exit:
+        atexit.register(ti.profiler.print_kernel_profiler_info, "count")
     return arch
 
 
