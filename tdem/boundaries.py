@@ -113,13 +113,16 @@ def damped(load: vec3, velocity: vec3, alpha: ti.f64) -> vec3:
 
 
 @ti.func
-def ring_velocity_step(force: vec3, velocity: vec3, mass: ti.f64, free: ti.f64, alpha: ti.f64, dt: ti.f64) -> vec3:
-    """Next ring velocity: x-y only, locally damped like a ball; zero while the rings are held."""
+def move_ring(rv: ti.template(), r: ti.i32, force: vec3, mass: ti.f64, free: ti.f64, alpha: ti.f64, dt: ti.f64):
+    """Ring r takes its load ``force`` and moves one step: x-y only, locally damped like a ball;
+    it stands still while the rings are held (``free`` 0)."""
+    rv[r, LOAD] = force
     v = vec3(0.0)
     if free > 0.5:
-        v = velocity + damped(vec3(force[0], force[1], 0.0), velocity, alpha) / mass * dt
+        v = rv[r, VELOCITY] + damped(vec3(force[0], force[1], 0.0), rv[r, VELOCITY], alpha) / mass * dt
         v[2] = 0.0
-    return v
+    rv[r, VELOCITY] = v
+    rv[r, POSITION] += v * dt
 
 
 class Planes:
@@ -286,10 +289,7 @@ class PebbleRings(Rings):
                 for k in range(rev[q, 0]):
                     flat = rev[q, 1 + k]
                     force += sv[flat // width, flat % width, SLOT_FORCE]
-            rv[r, LOAD] = force
-            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], control[RINGS_FREE], alpha, dt)
-            rv[r, VELOCITY] = v
-            rv[r, POSITION] += v * dt
+            move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], alpha, dt)
         max_displacement_sq = 0.0
         for p in range(ring_count * per_ring):
             q = ball_count + p
@@ -373,10 +373,7 @@ class SmoothRings(Rings):
             force = vec3(0.0)
             for b in range(blocks):
                 force += block[b, r]
-            rv[r, LOAD] = force
-            v = ring_velocity_step(force, rv[r, VELOCITY], ring_mass[r], control[RINGS_FREE], alpha, dt)
-            rv[r, VELOCITY] = v
-            rv[r, POSITION] += v * dt
+            move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], alpha, dt)
 
 
 RING_KINDS = (NoRings, PebbleRings, SmoothRings)

@@ -39,7 +39,7 @@ class Model:
     particles (balls then pebbles) at the start; a pebble carries its ring's mass
     (the contact's inertial mass). The current values live in the State (radius
     expansion grows them).
-    body: (P,) i32, -1 for a ball, the ring index for a pebble, -2 - the facet index for a cap grip.
+    Particles are recognised by index: balls below ball_count, then the ring pebbles, then the grips.
     grips: tdem.grips.GripGeometry or None: glued balls or ridge pebbles, particles grip_start ..
     grip_start + grip_count - 1 (after the pebbles), met with the ball_facet family; grip_offset (G,)
     vec3 and grip_cap (G,) i32 on the device.
@@ -52,7 +52,7 @@ class Model:
     """
 
     def __init__(self, *, ball_count: int, radius: np.ndarray, mass: np.ndarray, inertia: np.ndarray,
-                 body: np.ndarray, family_params: np.ndarray, facet_names: tuple[str, ...],
+                 family_params: np.ndarray, facet_names: tuple[str, ...],
                  facet_normal: np.ndarray, dt: float, gravity: np.ndarray, local_damping: float, skin: float,
                  initial_slots: int, rings: "RingGeometry | None" = None, grips=None,
                  law_names: tuple[str, str, str] = ("rrlinear",) * 3):
@@ -60,7 +60,6 @@ class Model:
         self.initial_radius = np.asarray(radius, np.float64)
         self.initial_mass = np.asarray(mass, np.float64)
         self.initial_inertia = np.asarray(inertia, np.float64)
-        self.body = np.asarray(body, np.int32)
         self.family_params = np.asarray(family_params, np.float64)
         self.facet_names = tuple(facet_names)
         self.facet_normal = np.asarray(facet_normal, np.float64).reshape(-1, 3)
@@ -123,19 +122,16 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
     """Build the static model for balls (and the pebbles of optional rings)."""
     ball_radius = np.asarray(ball_radius, np.float64)
     ball_mass = sphere_mass(ball_radius, ball_density)
-    radius, mass, inertia, body = [ball_radius], [ball_mass], [0.4 * ball_mass * ball_radius**2], \
-        [np.full(len(ball_radius), -1, np.int32)]
+    radius, mass, inertia = [ball_radius], [ball_mass], [0.4 * ball_mass * ball_radius**2]
     if rings is not None and len(rings.pebble_ring):
         pebbles = len(rings.pebble_ring)
         radius.append(np.full(pebbles, rings.pebble_radius))
         mass.append(rings.mass[rings.pebble_ring])
         inertia.append(np.zeros(pebbles))
-        body.append(rings.pebble_ring.astype(np.int32))
     if grips is not None:
         radius.append(grips.radius)
         mass.append(np.full(grips.count, GRIP_MASS))
         inertia.append(np.zeros(grips.count))
-        body.append(-2 - grips.cap.astype(np.int32))
     contact = config.contact
     families = np.array([family_row(contact.ball_ball), family_row(contact.ball_facet),
                          family_row(contact.ball_pebble)], np.float64)
@@ -148,7 +144,6 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         radius=np.concatenate(radius),
         mass=np.concatenate(mass),
         inertia=np.concatenate(inertia),
-        body=np.concatenate(body),
         family_params=families,
         facet_names=tuple(facet_names),
         facet_normal=np.asarray(facet_normal, np.float64).reshape(-1, 3),
