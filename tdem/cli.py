@@ -97,6 +97,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="fixed colour-bar range of frames in m (m/s for velocity) (viz.color_range)")
     viz.add_argument("--forces", choices=("all", "above_mean", "none"),
                      help="which contact forces rerun logs (viz.forces)")
+    viz.add_argument("--force-range", metavar="LO,HI",
+                     help="fixed normal-force range of force frames and rerun's network in N (viz.force_range; "
+                          "default 0 to 4 sigma d^2)")
     show = sub.add_parser("config", help="print the effective config as TOML, every key resolved")
     show.add_argument("config", nargs="?", help="TOML config file (default: the embedded quick case)")
     show.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -111,6 +114,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="particle colour of the cut-away view (default displacement)")
     render.add_argument("--color-range", metavar="LO,HI",
                         help="colour-bar range in m (m/s, m for radius); default: the range over all snapshots")
+    render.add_argument("--force-range", metavar="LO,HI",
+                        help="normal-force range of the force views in N (default: the run's viz.force_range or "
+                             "0 to 4 sigma d^2, as its live frames)")
     render.add_argument("--forces", default="above_mean", choices=("all", "above_mean"),
                         help="contacts the force view draws (default above_mean: the strong chains)")
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view "
@@ -263,7 +269,7 @@ def entry() -> None:
 # Each viz flag of `tdem run` is a shorthand for `--set viz.<key>=...` (issue 10): checked by the config.
 VIZ_FLAGS = {"rerun_port": "--rerun-port", "serve_linger": "--serve-linger", "log_every": "--log-every",
              "frame_every": "--frame-every", "color_by": "--color-by", "color_range": "--color-range",
-             "forces": "--forces", "rerun": "--rerun", "rerun_url": "--rerun"}
+             "forces": "--forces", "force_range": "--force-range", "rerun": "--rerun", "rerun_url": "--rerun"}
 
 
 def parse_range(flag: str, text: str) -> list[float]:
@@ -295,6 +301,8 @@ def viz_overrides(args: argparse.Namespace) -> tuple[str, ...]:
             values[key] = value
     if getattr(args, "color_range", None) is not None:
         values["color_range"] = parse_range("--color-range", args.color_range)
+    if getattr(args, "force_range", None) is not None:
+        values["force_range"] = parse_range("--force-range", args.force_range)
     return tuple(f"viz.{key}={_toml_value(value)}" for key, value in values.items())
 
 
@@ -403,6 +411,8 @@ def _render(args: argparse.Namespace) -> int:
         raise BadInput(f"render --fps: must be a positive number, got {args.fps}")
     if args.color_range:
         parse_range("render --color-range", args.color_range)
+    if args.force_range:
+        parse_range("render --force-range", args.force_range)
     try:
         width, height = (int(v) for v in args.resolution.lower().split("x"))
     except ValueError:
@@ -419,13 +429,18 @@ def _render(args: argparse.Namespace) -> int:
 
     views = VIEWS if not args.view or "all" in args.view else tuple(dict.fromkeys(args.view))
     color_range = tuple(parse_range("render --color-range", args.color_range)) if args.color_range else None
+    force_range = tuple(parse_range("render --force-range", args.force_range)) if args.force_range else None
     runtime.init("cpu")
     output = render_run(args.run_dir, views=views, resolution=(width, height), animate=args.animate, fps=args.fps,
-                        color_by=args.color_by, color_range=color_range, forces=args.forces)
+                        color_by=args.color_by, color_range=color_range, forces=args.forces,
+                        force_range=force_range)
     for view, paths in output.frames.items():
         print(f"tdem: {len(paths)} {view} frames in {Path(args.run_dir) / 'frames'}")
     for view, path in output.animations.items():
         print(f"tdem: animation {path}")
+    if output.animations and not any(p.suffix == ".mp4" for p in output.animations.values()):
+        print("tdem: GIF, as imageio-ffmpeg is not installed; for MP4: pip install 'tdem[video]' "
+              "(or pip install imageio-ffmpeg)")
     return EXIT_OK
 
 

@@ -266,7 +266,8 @@ class CapConfig:
     the plane between them.
     """
 
-    kind: str = _f("flat", choices=("flat", "glued", "ridges"))
+    kind: str = _f("flat", choices=("flat", "glued", "ridges"), doc="cap faces: planes, planes with glued balls, "
+                                                                   "or planes with ridges (README: Caps that grip)")
     coverage: float = _f(0.3, gt=0.0, max=0.5, doc="glued: share of each cap face the glued balls cover "
                                                    "(projected discs; random placement jams near 0.55) [-]")
     ridge_height: float = _f(1.0e-3, gt=0.0, doc="ridges: height of a ridge above the face [m] (pebble radius "
@@ -305,8 +306,14 @@ class VizConfig:
     resolution: tuple[int, int] = _f((1280, 720), doc="PNG frame width, height [px]")
     color_by: str = _f("displacement", choices=("displacement", "velocity", "stage"),
                        doc="particle colour in rerun and frames (frames use displacement for stage)")
-    color_range: tuple[float, float] = _f((0.0, 0.0), doc="colour-bar range of frames [m or m/s]; [0, 0] = "
-                                                          "from the run (bottom-cap travel or speed in shear)")
+    color_range: tuple[float, float] = _f((0.0, 0.0), doc="colour-bar range of frames, fixed for the run; [0, 0] "
+                                                          "= from the config (bottom-cap travel or speed in "
+                                                          "shear) [m or m/s]")
+    force_range: tuple[float, float] = _f((0.0, 0.0), doc="normal-force range of the force frames' colours and "
+                                                          "widths and of rerun's force network, fixed for the run; "
+                                                          "[0, 0] = 0 to 4 sigma d^2 (sigma the largest stage "
+                                                          "stress, d the mean ball diameter; about the strongest "
+                                                          "1 % of contacts in shear) [N]")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -484,10 +491,11 @@ def _check_whole(config: Config, problems: list[str]) -> None:
         problems.append("stages: at least one [[stages]] entry is required")
     if config.viz.rerun == "connect" and not config.viz.rerun_url:
         problems.append("viz.rerun_url: required when viz.rerun = 'connect'")
-    lo, hi = config.viz.color_range
-    if (lo, hi) != (0.0, 0.0) and not (0.0 <= lo < hi):
-        problems.append(f"viz.color_range: must be [0, 0] (automatic) or [lo, hi] with 0 <= lo < hi, "
-                        f"got {list(config.viz.color_range)}")
+    for key in ("color_range", "force_range"):
+        lo, hi = getattr(config.viz, key)
+        if (lo, hi) != (0.0, 0.0) and not (0.0 <= lo < hi):
+            problems.append(f"viz.{key}: must be [0, 0] (automatic) or [lo, hi] with 0 <= lo < hi, "
+                            f"got {[lo, hi]}")
     if min(config.viz.resolution) < 16:
         problems.append(f"viz.resolution: must be at least 16 x 16 px, got {list(config.viz.resolution)}")
     specimen_kinds = {"generate", "settle", "consolidate", "shear"}

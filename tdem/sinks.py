@@ -357,6 +357,7 @@ def frame_from_record(run, recorder: Recorder):
         specimen_radius=spec.radius,
         scalars={k: float(values[k]) for k in SERIES_SCALARS if k in values and np.isfinite(values[k])},
         rose_bin_deg=rose.bin_deg, rose_mean_force=rose.mean_force, rose_density=rose.density,
+        grip_position=snap.grip_position, grip_radius=snap.grip_radius,
     )
 
 

@@ -187,6 +187,26 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
     assert (snap.wall_kind == 1).sum() == on_grip.sum() + plane_contacts
     assert set(np.unique(snap.wall_index[snap.wall_kind == 1])) <= {CAP_BOTTOM, CAP_TOP}
     np.testing.assert_array_equal(snap.grip_radius, m.grips.radius)
+    # The viewers get the grips where the solver has them (the Frame of a record), and the slice
+    # view draws those of its slab on both cap faces.
+    import dataclasses
+
+    from tdem import sinks
+    from tdem.viz.frames import SLICE_HALF_WIDTH, frame_cameras
+    from tdem.viz.render import Renderer
+
+    recorder = sinks.Recorder()
+    recorder.update(run)
+    frame = sinks.frame_from_record(run, recorder)
+    np.testing.assert_array_equal(frame.grip_position, s.position.to_numpy()[m.grip_start:m.grip_start + m.grip_count])
+    _, side = frame_cameras(frame.specimen_radius, frame.specimen_height, (320, 180))
+    renderer = Renderer(320, 180)
+    image = renderer.render_forces(frame, side, slab_half_width=SLICE_HALF_WIDTH, legend=False)
+    flat = renderer.render_forces(dataclasses.replace(frame, grip_position=np.zeros((0, 3)), grip_radius=np.zeros(0)),
+                                  side, slab_half_width=SLICE_HALF_WIDTH, legend=False)
+    rows = np.nonzero(np.any(image != flat, axis=(1, 2)))[0]
+    middle = 0.5 * (side.project([0, 0, frame.cap_top_z])[1] + side.project(frame.cap_bottom_position)[1])
+    assert (rows < middle).sum() > 3 and (rows > middle).sum() > 3  # grip pixels by the top and by the bottom cap
 
 
 @pytest.mark.slow

@@ -1,5 +1,6 @@
 """Software renderer, PNG frame sink and offline rendering of results.h5."""
 
+import dataclasses
 import math
 
 import h5py
@@ -97,8 +98,10 @@ def test_cutaway_hides_a_sphere_in_the_removed_quadrant_and_keeps_one_outside(sm
     both = small.render_cutaway(sphere_frame([inside, outside], 0.003), camera, color_by="radius", legend=False)
     only_outside = small.render_cutaway(sphere_frame([outside], 0.003), camera, color_by="radius", legend=False)
     assert np.array_equal(both, only_outside)
-    assert is_white(both[pixel_of(camera, inside)])
-    assert not is_white(both[pixel_of(camera, outside)])
+    # Where the removed sphere was, what lies behind it shows (the caps, or the white background).
+    empty = small.render_cutaway(sphere_frame(np.zeros((0, 3)), 0.003), camera, color_by="radius", legend=False)
+    assert tuple(both[pixel_of(camera, inside)]) == tuple(empty[pixel_of(camera, inside)])
+    assert tuple(both[pixel_of(camera, outside)]) != tuple(empty[pixel_of(camera, outside)])
     uncut = small.render(camera, sphere_center=[inside], sphere_radius=[0.003], sphere_color=[RED])
     assert not is_white(uncut[pixel_of(camera, inside)])
 
@@ -230,12 +233,6 @@ def test_render_run_writes_pngs_and_an_animation(tmp_path):
         assert animation.shape[:3] == (2, 90, 160)
 
 
-def _has_ffmpeg() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("imageio_ffmpeg") is not None
-
-
 def test_save_png_and_gif_round_trip(tmp_path):
     images = [np.full((9, 16, 3), v, dtype=np.uint8) for v in (0, 128, 255)]
     paths = [save_png(tmp_path / f"f{k}.png", image) for k, image in enumerate(images)]
@@ -246,8 +243,10 @@ def test_save_png_and_gif_round_trip(tmp_path):
     assert frames.shape[:3] == (3, 9, 16) and frames[2, 0, 0, 0] == 255
 
 
-@pytest.mark.skipif(_has_ffmpeg(), reason="checks the fallback for when imageio-ffmpeg is missing")
-def test_mp4_without_ffmpeg_falls_back_to_gif(tmp_path):
+def test_mp4_without_ffmpeg_falls_back_to_gif(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # as if the video extra were not installed
     path = save_png(tmp_path / "f.png", np.zeros((9, 16, 3), dtype=np.uint8))
     with pytest.warns(RuntimeWarning, match="imageio-ffmpeg"):
         out = assemble_animation([path], tmp_path / "a.mp4")
@@ -348,3 +347,176 @@ def test_the_legend_draws_a_scale_bar_of_the_stated_length_and_the_shear_arrow(s
     assert length_px == pytest.approx(0.010 * camera.focal_px, rel=1e-9)  # orthographic: exact px per m
     (x0, y0), (x1, y1), label = guides["arrow"]
     assert x1 > x0 and abs(y1 - y0) < 1e-6 and "shear" in label  # +x is to the right in this side view
+
+
+# ---------------------------------------------------------------------------- caps, grips, force scale, video
+
+
+def test_caps_are_translucent_solid_plates_cut_like_the_cutaway(small):
+    from tdem.viz.render import CapSolid
+
+    # Looking straight down on a cap plate of radius 10 mm, 2 mm thick, its top at z = 0.
+    camera = Camera(eye=(0.0, 0.0, 0.2), look_at=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), orthographic=True,
+                    fov_deg=10.0, width=320, height=180)
+    px_per_m = camera.focal_px
+    whole = CapSolid(center=(0.0, 0.0, -0.001), radius=0.01, thickness=0.002)
+    cut = dataclasses.replace(whole, cut=(1.0, -1.0, 0.0, 0.0))  # the x > 0, y < 0 quadrant removed
+    red_under = dict(sphere_center=[(0.004, 0.004, -0.01)], sphere_radius=[0.002], sphere_color=[RED])
+    red_over = dict(sphere_center=[(-0.004, -0.004, 0.005)], sphere_radius=[0.002], sphere_color=[RED])
+
+    def drawn(image):
+        return np.any(image != 255, axis=2)
+
+    disc = small.render(camera, caps=[whole])
+    # A solid disc, not an outline: its whole area is drawn, in a blend of the cap colour and the white behind.
+    assert np.count_nonzero(drawn(disc)) == pytest.approx(math.pi * (0.01 * px_per_m) ** 2, rel=0.05)
+    centre = disc[pixel_of(camera, (0.0005, 0.0005, 0.0))].astype(int)
+    assert 100 < centre.min() and centre.max() < 250 and centre[2] > centre[0]  # translucent steel blue-grey
+    quarter = small.render(camera, caps=[cut])
+    assert np.count_nonzero(drawn(quarter)) == pytest.approx(0.75 * np.count_nonzero(drawn(disc)), rel=0.03)
+    assert is_white(quarter[pixel_of(camera, (0.005, -0.005, 0.0))])
+    assert not is_white(quarter[pixel_of(camera, (-0.005, 0.005, 0.0))])
+    # A ball under the cap shows through it, tinted; a ball above it is untouched.
+    alone = small.render(camera, **red_under)
+    under = small.render(camera, caps=[whole], **red_under)
+    at = pixel_of(camera, red_under["sphere_center"][0])
+    r, g, b = (int(v) for v in under[at])
+    assert r > g + 40 and r > b + 30 and (r, g, b) != tuple(int(v) for v in alone[at])
+    over = small.render(camera, caps=[whole], **red_over)
+    at = pixel_of(camera, red_over["sphere_center"][0])
+    assert tuple(over[at]) == tuple(small.render(camera, **red_over)[at])
+
+
+def grip_like(pixels) -> np.ndarray:
+    """Shaded GRIP_COLOR (steel blue-grey, darker than the caps): blue above green above red, not bright."""
+    rgb = np.asarray(pixels, dtype=int).reshape(-1, 3)
+    return (rgb[:, 2] > rgb[:, 0] + 8) & (rgb[:, 1] >= rgb[:, 0]) & (rgb[:, 2] >= rgb[:, 1]) & (rgb[:, 0] < 150)
+
+
+def test_grips_are_drawn_in_the_cutaway_and_in_the_slice(small):
+    from tdem.viz.frames import SLICE_HALF_WIDTH, frame_cameras
+
+    gripped = example_frame(n=60, seed=3, grips=True)
+    flat = dataclasses.replace(gripped, grip_position=np.zeros((0, 3)), grip_radius=np.zeros(0))
+    assert gripped.grip_count > 100
+    camera, side = frame_cameras(gripped.specimen_radius, gripped.specimen_height, (320, 180))
+    with_grips = small.render_cutaway(gripped, camera, legend=False)
+    without = small.render_cutaway(flat, camera, legend=False)
+    changed = np.any(with_grips != without, axis=2)
+    # Hundreds of grips of 1.2 mm on both faces: well over a thousand pixels at 320 x 180, nearly all grip-coloured.
+    assert np.count_nonzero(changed) > 1500
+    assert np.mean(grip_like(with_grips[changed])) > 0.8
+    # The removed quadrant takes its grips with it.
+    removed = ~cutaway_mask(gripped.grip_position, camera)
+    assert removed.any()
+    # In the slice, the grips of the |y| <= 2 mm slab rest on the cap faces in the caps' colour.
+    slice_image = small.render_forces(gripped, side, slab_half_width=SLICE_HALF_WIDTH, legend=False)
+    slice_flat = small.render_forces(flat, side, slab_half_width=SLICE_HALF_WIDTH, legend=False)
+    in_slab = np.abs(gripped.grip_position[:, 1]) <= SLICE_HALF_WIDTH
+    assert in_slab.sum() >= 20
+    changed = np.any(slice_image != slice_flat, axis=2)
+    # One row of grips per face seen side-on (they hide each other along y): at least half of the
+    # discs' area, less the ring outlines drawn over the bottom row, in the grips' colour.
+    row = 2 * SPECIMEN_RADIUS / 0.004 * math.pi * (0.0012 * side.focal_px) ** 2
+    assert np.count_nonzero(changed) > row
+    assert np.mean(grip_like(slice_image[changed])) > 0.8
+    centres = [pixel_of(side, p) for p in gripped.grip_position[in_slab] if p[2] > 0.01]  # the top row
+    assert np.mean(grip_like(np.array([slice_image[p] for p in centres]))) > 0.9
+    assert all(is_white(slice_flat[p]) for p in centres)
+
+
+def test_live_frames_keep_one_force_scale_for_the_whole_run(tmp_path):
+    # The second frame's forces are all 3x the first's: with one fixed scale its chains are darker and wider;
+    # a scale re-fitted to each frame (the old behaviour) would have drawn the two networks identically.
+    first = example_frame(n=80, seed=5, step=0)
+    second = dataclasses.replace(example_frame(n=80, seed=5, step=10), contact_force=3.0 * first.contact_force)
+    writer = FrameWriter(tmp_path, every=1, resolution=(320, 180), views=("forces", "slice"), forces="all")
+    for frame in (first, second):
+        writer.write(frame)
+    assert writer.force_range == (0.0, pytest.approx(first.contact_force.max()))
+    for view in ("forces", "slice"):
+        a, b = (iio.imread(p) for p in writer.paths[view])
+        bar = slice(int(0.15 * 180), int(0.85 * 180))  # below the titles, which differ
+        np.testing.assert_array_equal(colour_bar_column(a)[bar], colour_bar_column(b)[bar])  # same bar and labels
+        body = (slice(int(0.12 * 180), int(0.88 * 180)), slice(0, int(0.8 * 320)))
+
+        def force_pixels(img):  # (orange to red: wider chains, dark red: stronger colours)
+            rgb = img[body].reshape(-1, 3).astype(int)
+            return (np.count_nonzero(rgb[:, 0] > rgb[:, 2] + 60),
+                    np.count_nonzero((rgb[:, 0] > rgb[:, 1] + 80) & (rgb[:, 0] < 200)))
+
+        (wide_a, dark_a), (wide_b, dark_b) = force_pixels(a), force_pixels(b)
+        assert wide_b > 1.3 * wide_a and dark_b > 1.5 * dark_a + 20, (view, force_pixels(a), force_pixels(b))
+    # A range given once holds for every frame.
+    fixed = FrameWriter(tmp_path / "fixed", every=1, resolution=(320, 180), views=("forces",), force_range=(0.0, 20.0))
+    fixed.write(first)
+    fixed.write(second)
+    assert fixed.force_range == (0.0, 20.0)
+
+
+def test_the_default_force_range_is_four_sigma_d_squared_from_the_stored_config(tmp_path):
+    from tdem import config
+    from tdem.viz.frames import FORCE_RANGE_STRESS_FACTOR, force_range_for_stress, stored_force_range
+
+    assert f"{FORCE_RANGE_STRESS_FACTOR:g} sigma d^2" in config.VizConfig.__dataclass_fields__["force_range"].metadata["doc"]
+    write_results(tmp_path / "results.h5")  # balls of 1.5 mm radius
+    assert stored_force_range(tmp_path / "results.h5") is None  # no stored config: the caller falls back
+    text = ('[specimen]\n[[stages]]\nkind = "generate"\n[[stages]]\nkind = "consolidate"\nstress = 100.0e3\n'
+            '[[stages]]\nkind = "shear"\n')  # generation at 5 kPa, consolidation to 100 kPa
+    with h5py.File(tmp_path / "results.h5", "a") as h5:
+        h5.attrs["config"] = text
+    assert stored_force_range(tmp_path / "results.h5") == (0.0, pytest.approx(4 * 100e3 * 0.003**2))
+    assert force_range_for_stress(100e3, 0.003) == (0.0, pytest.approx(3.6))
+    with h5py.File(tmp_path / "results.h5", "a") as h5:
+        h5.attrs["config"] = text + "[viz]\nforce_range = [0.5, 2.0]\n"
+    assert stored_force_range(tmp_path / "results.h5") == (0.5, 2.0)
+
+
+def test_frame_from_snapshot_reads_the_grips(tmp_path):
+    write_results(tmp_path / "results.h5")
+    grips = np.array([[0.001, 0.0, 0.0008], [0.0, 0.002, 0.0192]])
+    with h5py.File(tmp_path / "results.h5", "a") as h5:
+        h5["snapshots/100/grip_position"] = grips
+        h5["snapshots/100/grip_radius"] = np.array([0.0008, 0.0008])
+        flat = frame_from_snapshot(h5, 0)
+        gripped = frame_from_snapshot(h5, 100)
+    assert flat.grip_count == 0
+    np.testing.assert_array_equal(gripped.grip_position, grips)
+    assert gripped.grip_radius.tolist() == [0.0008, 0.0008]
+
+
+def render_cli(run_dir, *flags) -> int:
+    from tdem import cli
+
+    return cli.main(["render", str(run_dir), "--view", "cutaway", "--view", "slice", "--resolution", "160x90",
+                     "--animate", "--fps", "4", *flags])
+
+
+def test_render_animate_writes_an_mp4_of_every_frame_at_the_frames_size(tmp_path, capsys):
+    from tdem.viz.frames import has_ffmpeg
+
+    assert has_ffmpeg(), "imageio-ffmpeg is in the test extra: pip install -e '.[test]'"
+    write_results(tmp_path / "results.h5", steps=(0, 100, 200))
+    assert render_cli(tmp_path) == 0
+    out = capsys.readouterr().out
+    for view in ("cutaway", "slice"):
+        path = tmp_path / f"{view}.mp4"
+        assert f"tdem: animation {path}" in out
+        video = iio.imread(path, plugin="FFMPEG", index=None)  # read back through ffmpeg
+        assert video.shape == (3, 90, 160, 3)  # every snapshot, not rescaled to a multiple of 16
+        first = iio.imread(tmp_path / "frames" / f"{view}_000000000.png")
+        assert np.abs(video[0].astype(int) - first.astype(int)).mean() < 8  # the frame itself, lossy
+    assert not list(tmp_path.glob("*.gif"))
+
+
+def test_render_animate_without_imageio_ffmpeg_writes_a_gif(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # `import imageio_ffmpeg` now fails
+    write_results(tmp_path / "results.h5", steps=(0, 100, 200))
+    assert render_cli(tmp_path) == 0
+    out = capsys.readouterr().out
+    assert "pip install 'tdem[video]'" in out
+    for view in ("cutaway", "slice"):
+        assert not (tmp_path / f"{view}.mp4").exists()
+        assert iio.imread(tmp_path / f"{view}.gif", index=None).shape[:3] == (3, 90, 160)

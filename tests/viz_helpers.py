@@ -12,9 +12,23 @@ SPECIMEN_HEIGHT = 0.02  # [m]
 RING_HEIGHT = 0.00116  # [m]
 
 
+def grip_layer(spacing: float = 0.004, radius: float = 0.0012, *, bottom_z: float = 0.0,
+               top_z: float = SPECIMEN_HEIGHT, face_radius: float = SPECIMEN_RADIUS) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (G, 3), radii (G,)) of grips resting on both cap faces: a square grid inside the face."""
+    axis = np.arange(-face_radius, face_radius + 1e-12, spacing)
+    x, y = (a.ravel() for a in np.meshgrid(axis, axis))
+    inside = np.hypot(x, y) <= face_radius - radius
+    x, y = x[inside], y[inside]
+    bottom = np.stack([x, y, np.full(len(x), bottom_z + radius)], axis=1)
+    top = np.stack([x, y, np.full(len(x), top_z - radius)], axis=1)
+    position = np.concatenate([bottom, top])
+    return position, np.full(len(position), radius)
+
+
 def example_frame(n: int = 60, seed: int = 0, *, n_contacts: int | None = None, n_rings: int = 4,
-                  step: int = 0, time: float = 0.0, stage: str = "shear") -> Frame:
-    """A random but plausible frame: `n` balls in the specimen cylinder, random contacts, rings and a rose."""
+                  step: int = 0, time: float = 0.0, stage: str = "shear", grips: bool = False) -> Frame:
+    """A random but plausible frame: `n` balls in the specimen cylinder, random contacts, rings and a rose
+    (and with `grips`, a grid of grips on both cap faces, `grip_layer`)."""
     rng = np.random.default_rng(seed)
     radius = rng.uniform(0.0009, 0.0016, n)
     angle = rng.uniform(0.0, 2.0 * np.pi, n)
@@ -40,6 +54,7 @@ def example_frame(n: int = 60, seed: int = 0, *, n_contacts: int | None = None, 
         cap_top_z=SPECIMEN_HEIGHT, cap_bottom_position=np.zeros(3), specimen_radius=SPECIMEN_RADIUS,
         scalars={"stress_ratio": 0.1 + 0.01 * step, "vertical_stress": 2.0e5},
         rose_bin_deg=bin_deg, rose_mean_force=mean_force, rose_density=density,
+        **(dict(zip(("grip_position", "grip_radius"), grip_layer())) if grips else {}),
     )
 
 

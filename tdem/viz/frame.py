@@ -49,6 +49,9 @@ class Frame:
         rose_bin_deg: (B,) float64, rose bin centres in [0, 180) [deg].
         rose_mean_force: (B,) float64, mean normal force per bin [N].
         rose_density: (B,) float64, fraction of contacts per bin (sums to 1 when contacts exist).
+        grip_position: (G, 3) float64, centres of the caps' grips (glued balls or ridge pebbles,
+            `[caps] kind`), which move rigidly with their cap; G = 0 for flat caps [m].
+        grip_radius: (G,) float64, grip radii [m].
     """
 
     step: int
@@ -70,6 +73,8 @@ class Frame:
     rose_bin_deg: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     rose_mean_force: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     rose_density: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    grip_position: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    grip_radius: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self):
         # Frozen: normalise through object.__setattr__ so every sink can rely on dtype and shape.
@@ -106,6 +111,11 @@ class Frame:
         b = self.rose_bin_deg.shape[0]
         if self.rose_mean_force.shape[0] != b or self.rose_density.shape[0] != b:
             raise ValueError("Frame.rose_bin_deg, rose_mean_force and rose_density must have the same length")
+        put("grip_position", _f64(self.grip_position, (3,), "grip_position"))
+        put("grip_radius", _f64(self.grip_radius, (), "grip_radius"))
+        if self.grip_radius.shape[0] != self.grip_position.shape[0]:
+            raise ValueError(f"Frame.grip_radius has {self.grip_radius.shape[0]} rows, "
+                             f"grip_position has {self.grip_position.shape[0]}")
 
     @property
     def particle_count(self) -> int:
@@ -116,6 +126,11 @@ class Frame:
     def contact_count(self) -> int:
         """Number of ball-ball contacts C."""
         return self.contact_segments.shape[0]
+
+    @property
+    def grip_count(self) -> int:
+        """Number of cap grips G (0 for flat caps)."""
+        return self.grip_position.shape[0]
 
     @property
     def specimen_height(self) -> float:
@@ -153,3 +168,35 @@ def cap_outlines(frame: Frame, n_segments: int = 64) -> np.ndarray:
     """
     centres = np.array([frame.cap_bottom_position, [0.0, 0.0, frame.cap_top_z]])
     return _circles(centres, frame.specimen_radius, n_segments)
+
+
+CAP_THICKNESS = 0.1
+"""Drawn thickness of a cap plate, as a fraction of the specimen radius (a picture, not the apparatus)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CapPlate:
+    """One cap drawn as a solid disc outside the specimen: centre of the disc, its radius, thickness [m].
+
+    `face_z` is the cap plane (the face the specimen rests on or under); the
+    plate extends `thickness` away from the specimen from there.
+    """
+
+    center: np.ndarray
+    radius: float
+    thickness: float
+    face_z: float
+
+
+def cap_plates(frame: Frame) -> tuple[CapPlate, CapPlate]:
+    """(bottom, top) cap plates: discs of `specimen_radius`, `CAP_THICKNESS` x radius thick, outside the specimen.
+
+    The bottom one is centred under `cap_bottom_position` (so it shows the shear
+    offset), the top one on the z axis, which the top cap never leaves.
+    """
+    thickness = CAP_THICKNESS * frame.specimen_radius
+    bottom = np.asarray(frame.cap_bottom_position, float)
+    return (CapPlate(center=bottom - [0.0, 0.0, 0.5 * thickness], radius=frame.specimen_radius,
+                     thickness=thickness, face_z=float(bottom[2])),
+            CapPlate(center=np.array([0.0, 0.0, frame.cap_top_z + 0.5 * thickness]), radius=frame.specimen_radius,
+                     thickness=thickness, face_z=frame.cap_top_z))

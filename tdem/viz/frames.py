@@ -9,7 +9,6 @@ step.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -89,8 +88,8 @@ def frame_from_snapshot(h5, step: int) -> Frame:
     Contact segments join the centres of each `contact_pairs` row; the normal
     force is |contact_force . contact_normal|; the rose comes from
     `rose_diagram`; scalars are the `/series` row at (or just before) `step`.
-    Missing velocity or displacement datasets read as zeros, missing ring or
-    contact datasets as empty.
+    Missing velocity or displacement datasets read as zeros, missing ring,
+    contact or grip datasets (a run with flat caps has no grips) as empty.
     """
     group = h5["snapshots"][str(step)]
     attrs = group.attrs
@@ -115,6 +114,7 @@ def frame_from_snapshot(h5, step: int) -> Frame:
         specimen_radius=float(attrs["specimen_radius"]),
         scalars=_series_scalars(h5, step),
         rose_bin_deg=bin_deg, rose_mean_force=mean_force, rose_density=density,
+        grip_position=_dataset(group, "grip_position", (3,)), grip_radius=_dataset(group, "grip_radius", ()),
     )
 
 
@@ -128,6 +128,26 @@ def iter_snapshot_frames(results_path: str | Path) -> Iterator[Frame]:
 
 
 # ----------------------------------------------------------------------------- PNG sink
+
+def frame_cameras(radius: float, height: float, resolution: tuple[int, int]):
+    """(perspective, side) cameras of the frames for a specimen of `radius` and `height` [m] on z = 0.
+
+    Both frame the specimen with its cap plates (`tdem.viz.frame.cap_plates`)
+    and leave bands at the top and bottom for the title, the scale bar and the
+    shear arrow; the side view (the slice, orthographic along +y) also leaves
+    room for the bottom cap's travel, 40 % of a specimen height each way.
+    """
+    from tdem.viz.frame import CAP_THICKNESS
+    from tdem.viz.render import Camera
+
+    height = max(float(height), 1e-9)
+    plate = CAP_THICKNESS * radius
+    common = dict(resolution=resolution, z_bottom=-plate, margin_y=0.12)
+    perspective = Camera.for_specimen(radius, height + 2.0 * plate, **common)
+    side = Camera.for_specimen(radius + 0.4 * height, height + 2.0 * plate, azimuth_deg=-90.0, elevation_deg=0.0,
+                               orthographic=True, **common)
+    return perspective, side
+
 
 def frame_path(out_dir: str | Path, view: str, step: int) -> Path:
     """`out_dir/frames/<view>_<step:09d>.png`."""
@@ -153,7 +173,9 @@ class FrameWriter:
         color_by: particle colouring of the cut-away view ("displacement", "velocity", "radius").
         color_range: (lo, hi) of the cut-away's colour bar [SI], the same for every
             frame; None: each frame's own range (frames then do not compare).
-        force_range: (lo, hi) [N] of the force colour bar; None: each frame's.
+        force_range: (lo, hi) [N] of the force views' colours and widths, the same
+            for every frame (`force_range_for_stress` gives the run's default);
+            None: fixed at the first frame written from its largest force.
         forces: "above_mean" (the strong chains) or "all" contacts in the force view.
     """
 
@@ -186,19 +208,16 @@ class FrameWriter:
         """Render and save `frame` if it is due; return the PNG paths written (possibly none)."""
         if self._last_step is not None and frame.step < self._last_step + self.every:
             return []
-        from tdem.viz.render import Camera, Renderer, save_png
+        from tdem.viz.render import Renderer, save_png
 
         if self._renderer is None:
             self._renderer = Renderer(*self.resolution)
-        if self.camera is None:
-            self.camera = Camera.for_specimen(frame.specimen_radius, max(frame.specimen_height, 1e-9),
-                                              resolution=self.resolution)
-        if self._side_camera is None:
-            # Room for the bottom cap's travel (40 % of a specimen height each way).
-            self._side_camera = Camera.for_specimen(frame.specimen_radius + 0.4 * frame.specimen_height,
-                                                    max(frame.specimen_height, 1e-9),
-                                                    resolution=self.resolution, azimuth_deg=-90.0,
-                                                    elevation_deg=0.0, orthographic=True)
+        if self.camera is None or self._side_camera is None:
+            perspective, side = frame_cameras(frame.specimen_radius, frame.specimen_height, self.resolution)
+            self.camera = self.camera or perspective
+            self._side_camera = self._side_camera or side
+        if self.force_range is None:  # fixed once, so that later frames compare with the first
+            self.force_range = (0.0, float(np.max(frame.contact_force, initial=0.0)) or 1.0)
         written = []
         for view in self.views:
             if view == "cutaway":
@@ -222,30 +241,42 @@ class FrameWriter:
 
 # ----------------------------------------------------------------------------- animation, offline render
 
-def _has_ffmpeg() -> bool:
-    return importlib.util.find_spec("imageio_ffmpeg") is not None
+def has_ffmpeg() -> bool:
+    """Whether MP4 can be written: the optional imageio-ffmpeg (`pip install tdem[video]`) imports."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def assemble_animation(png_paths: Sequence[str | Path], out_path: str | Path, fps: float = 10.0) -> Path:
     """Join PNG frames into an animation at `fps` frames per second; return the file written.
 
     The format follows `out_path`'s suffix: ".gif" (Pillow, always available)
-    or ".mp4" (needs the optional imageio-ffmpeg; without it a warning is
-    issued and a GIF is written next to `out_path` instead).
+    or ".mp4" (H.264 in yuv420p, which most players read; needs the optional
+    imageio-ffmpeg, and without it a warning is issued and a GIF is written
+    next to `out_path` instead). An MP4 keeps the frames' size: an odd width
+    or height is padded by one white pixel (H.264 needs even sides) rather
+    than the frames being rescaled.
     """
     import imageio.v3 as iio
 
     if not png_paths:
         raise ValueError("assemble_animation needs at least one frame")
     out_path = Path(out_path)
-    if out_path.suffix.lower() == ".mp4" and not _has_ffmpeg():
+    if out_path.suffix.lower() == ".mp4" and not has_ffmpeg():
         warnings.warn(f"imageio-ffmpeg is not installed; writing {out_path.with_suffix('.gif')} instead of "
                       f"{out_path}", RuntimeWarning, stacklevel=2)
         out_path = out_path.with_suffix(".gif")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     frames = np.stack([iio.imread(p)[..., :3] for p in png_paths])
     if out_path.suffix.lower() == ".mp4":
-        iio.imwrite(out_path, frames, plugin="FFMPEG", fps=fps)
+        _, height, width, _ = frames.shape
+        frames = np.pad(frames, ((0, 0), (0, height % 2), (0, width % 2), (0, 0)), constant_values=255)
+        # macro_block_size=2: imageio-ffmpeg would otherwise rescale to a multiple of 16 px.
+        iio.imwrite(out_path, frames, plugin="FFMPEG", fps=fps, codec="libx264", pixelformat="yuv420p",
+                    macro_block_size=2)
     else:
         # Pillow takes the per-frame duration in milliseconds; loop=0 repeats forever.
         iio.imwrite(out_path, frames, extension=".gif", plugin="pillow", duration=1000.0 / fps, loop=0)
@@ -258,6 +289,56 @@ class RenderOutput:
 
     frames: dict[str, list[Path]]
     animations: dict[str, Path]
+
+
+FORCE_RANGE_STRESS_FACTOR = 4.0
+"""Default top of the force range, in units of sigma d^2 (`force_range_for_stress`)."""
+
+
+def force_range_for_stress(stress: float, mean_diameter: float) -> tuple[float, float]:
+    """The default force range of a run [N]: 0 to 4 sigma d^2.
+
+    sigma [Pa] is the largest vertical stress the run's stages apply, d [m] the
+    mean ball diameter. A packing's mean contact normal force is about
+    pi d^2 p / (Z (1 - n)) (p the mean stress, Z the coordination number, n
+    the porosity), of order sigma d^2; in the quick case it is 0.5 sigma d^2
+    after consolidation and 0.6 to 0.9 sigma d^2 through shear, where the
+    99th percentile reaches 3.1 to 3.9 sigma d^2. So the top of the range is
+    where the strongest 1 % of contacts of the sheared specimen lie, and the
+    weak forces of the earlier stages read as weak. Fixed before the run
+    starts, so every live frame of a run uses it.
+    """
+    top = FORCE_RANGE_STRESS_FACTOR * float(stress) * float(mean_diameter) ** 2
+    return (0.0, top) if top > 0 else (0.0, 1.0)
+
+
+def config_force_range(config, mean_diameter: float) -> tuple[float, float]:
+    """`viz.force_range` when set, else `force_range_for_stress` at the config's largest stage stress [N]."""
+    lo, hi = config.viz.force_range
+    if hi > lo:
+        return float(lo), float(hi)
+    stress = max((float(getattr(stage, "stress", 0.0) or 0.0) for stage in config.stages), default=0.0)
+    return force_range_for_stress(stress, mean_diameter)
+
+
+def stored_force_range(results_path: str | Path) -> tuple[float, float] | None:
+    """The force range live frames of this run used (`config_force_range` of the config stored in
+    results.h5, with the mean diameter of its last snapshot); None without a readable config."""
+    import h5py
+
+    from tdem import config as schema
+
+    with h5py.File(results_path, "r", locking=False) as h5:
+        text = h5.attrs.get("config")
+        steps = snapshot_steps(h5)
+        if text is None or not steps:
+            return None
+        radius = np.asarray(h5["snapshots"][str(steps[-1])]["radius"][()], dtype=np.float64)
+    try:
+        cfg = schema.load_text(_text(text))
+    except Exception:  # noqa: BLE001 - an old or foreign config: fall back to the data
+        return None
+    return config_force_range(cfg, 2.0 * float(radius.mean())) if radius.size else None
 
 
 def value_ranges(results_path: str | Path, color_by: str) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -280,18 +361,20 @@ def value_ranges(results_path: str | Path, color_by: str) -> tuple[tuple[float, 
 
 def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution: tuple[int, int] = (1280, 720),
                animate: bool = True, fps: float = 10.0, color_by: str = "displacement",
-               color_range: tuple[float, float] | None = None, forces: str = "above_mean") -> RenderOutput:
+               color_range: tuple[float, float] | None = None, forces: str = "above_mean",
+               force_range: tuple[float, float] | None = None) -> RenderOutput:
     """Render every snapshot of `run_dir/results.h5` to `run_dir/frames/<view>_<step:09d>.png`.
 
     One camera frames the tallest specimen over all snapshots, and one colour
     range (`color_range`, default `value_ranges` over the run) and one force
-    range serve every frame, so the frames line up and compare. With
-    `animate`, each view's frames are joined into `run_dir/<view>.mp4` when
-    imageio-ffmpeg is installed, else `run_dir/<view>.gif`.
+    range serve every frame, so the frames line up and compare. The force
+    range is `force_range`, else the one the run's live frames used
+    (`stored_force_range`: viz.force_range or 4 sigma d^2), else 0 to the
+    run's largest force. With `animate`, each view's frames are joined into
+    `run_dir/<view>.mp4` when imageio-ffmpeg is installed, else
+    `run_dir/<view>.gif`.
     """
     import h5py
-
-    from tdem.viz.render import Camera
 
     run_dir = Path(run_dir)
     results = run_dir / "results.h5"
@@ -302,8 +385,9 @@ def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution:
         attrs = [h5["snapshots"][str(s)].attrs for s in steps]
         radius = max(float(a["specimen_radius"]) for a in attrs)
         height = max(float(a["cap_top_z"]) - float(np.asarray(a["cap_bottom_position"])[2]) for a in attrs)
-    camera = Camera.for_specimen(radius, height, resolution=resolution)
-    particle_range, force_range = value_ranges(results, color_by)
+    camera, _ = frame_cameras(radius, height, resolution)
+    particle_range, largest_force = value_ranges(results, color_by)
+    force_range = force_range or stored_force_range(results) or largest_force
     # every=1: each stored snapshot is wanted, whatever the spacing of their steps.
     writer = FrameWriter(run_dir, every=1, resolution=resolution, views=views, camera=camera, color_by=color_by,
                          color_range=color_range or particle_range, force_range=force_range, forces=forces)
@@ -311,7 +395,7 @@ def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution:
         writer.write(frame)
     animations = {}
     if animate:
-        suffix = ".mp4" if _has_ffmpeg() else ".gif"
+        suffix = ".mp4" if has_ffmpeg() else ".gif"
         for view, paths in writer.paths.items():
             animations[view] = assemble_animation(paths, run_dir / f"{view}{suffix}", fps)
     return RenderOutput(frames=writer.paths, animations=animations)

@@ -23,14 +23,14 @@ particle or segment count; there are no module-level fields.
 # No `from __future__ import annotations`: Taichi reads kernel annotations as objects.
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 import taichi as ti
 
 from tdem import runtime
-from tdem.viz.frame import Frame, cap_outlines, ring_outlines
+from tdem.viz.frame import Frame, cap_plates, ring_outlines
 
 _ID_BITS = 24
 _ID_MASK = (1 << _ID_BITS) - 1
@@ -56,7 +56,6 @@ _LIGHT = _unit3((-0.45, 0.6, -1.0))
 _HALFWAY = _unit3(np.add(_LIGHT, (0.0, 0.0, -1.0)))
 
 RING_COLOR = (150, 150, 150)
-CAP_COLOR = (70, 70, 70)
 BACKGROUND = (255, 255, 255)
 
 
@@ -179,8 +178,9 @@ class Camera:
     @classmethod
     def for_specimen(cls, radius: float, height: float, *, resolution: tuple[int, int] = (1280, 720),
                      azimuth_deg: float = -45.0, elevation_deg: float = 25.0, fov_deg: float = 30.0,
-                     orthographic: bool = False, margin_x: float = 0.13, margin_y: float = 0.08) -> "Camera":
-        """Frame a cylinder of `radius` and `height` [m] standing on z = 0 on the z axis.
+                     orthographic: bool = False, margin_x: float = 0.13, margin_y: float = 0.08,
+                     z_bottom: float = 0.0) -> "Camera":
+        """Frame a cylinder of `radius` and `height` [m] standing on z = `z_bottom` on the z axis.
 
         The eye looks at the cylinder's mid-height from `azimuth_deg` (from +x
         towards +y; the default -45 puts it in the x > 0, y < 0 quadrant) and
@@ -190,11 +190,11 @@ class Camera:
         (room for the colour bar and the title).
         """
         width, height_px = resolution
-        look_at = np.array([0.0, 0.0, 0.5 * height])
+        look_at = np.array([0.0, 0.0, z_bottom + 0.5 * height])
         az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
         direction = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         angle = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
-        rim = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros_like(angle)], axis=1)
+        rim = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.full_like(angle, z_bottom)], axis=1)
         outline = np.concatenate([rim, rim + [0.0, 0.0, height]])
 
         def camera_at(distance: float) -> Camera:
@@ -421,9 +421,78 @@ def _lit(normal, base):
     return ti.math.clamp(base * (_AMBIENT + _DIFFUSE * diffuse) + _SPECULAR * specular, 0.0, 1.0)
 
 
+# A cap solid's row in the (K, _CAP_COLS) float64 array of the shading kernel (view space):
+# centre (3), axis (3), radius, half thickness, cut flag, cut normals n1 (3) and n2 (3), a point q
+# of both cut planes (3), opacity.
+_CAP_COLS = 19
+
+
+@ti.func
+def _convex_entry(o, d, c, a, radius, half, use_plane, n, q):
+    """Where the ray o + t d enters a capped cylinder, optionally cut by a half-space.
+
+    The body is {|(p - c) x a| <= radius, |(p - c) . a| <= half} and, with
+    `use_plane`, {n . (p - q) <= 0}. It is convex, so the ray is inside it over
+    one interval: the latest entry and the earliest exit over the constraints.
+    Returns (t, nx, ny, nz, ok): entry distance, outward normal there, and
+    ok = 1.0 when the ray enters in front of its origin.
+    """
+    t_in = -1.0e30
+    t_out = 1.0e30
+    normal = ti.Vector([0.0, 0.0, -1.0])
+    ok = 1
+    w = o - c
+    da = d.dot(a)
+    wa = w.dot(a)
+    dp = d - da * a
+    wp = w - wa * a
+    qa = dp.dot(dp)
+    qb = 2.0 * wp.dot(dp)
+    qc = wp.dot(wp) - radius * radius
+    if qa < 1e-18:  # along the axis: inside the side wall throughout or never
+        if qc > 0.0:
+            ok = 0
+    else:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc < 0.0:
+            ok = 0
+        else:
+            root = ti.sqrt(disc)
+            t_in = (-qb - root) / (2.0 * qa)
+            t_out = (-qb + root) / (2.0 * qa)
+            normal = (wp + t_in * dp) / radius
+    if ti.abs(da) < 1e-12:
+        if ti.abs(wa) > half:
+            ok = 0
+    else:
+        ta = (-half - wa) / da
+        tb = (half - wa) / da
+        if ti.min(ta, tb) > t_in:
+            t_in = ti.min(ta, tb)
+            normal = a
+            if da > 0.0:
+                normal = -a
+        t_out = ti.min(t_out, ti.max(ta, tb))
+    if use_plane:
+        nd = n.dot(d)
+        nw = n.dot(o - q)
+        if ti.abs(nd) < 1e-12:
+            if nw > 0.0:
+                ok = 0
+        elif nd > 0.0:
+            t_out = ti.min(t_out, -nw / nd)
+        elif -nw / nd > t_in:
+            t_in = -nw / nd
+            normal = n
+    if t_in > t_out or t_in <= 0.0:
+        ok = 0
+    return ti.Vector([t_in, normal[0], normal[1], normal[2], ti.cast(ok, ti.f64)])
+
+
 @ti.kernel
 def _shade_kernel(zbuf: _i64_2, sphere_center: _f64_2, sphere_radius: _f64_1, sphere_color: _u8_2,
                   segment: _f64_3, segment_half_width: _f64_1, segment_color: _u8_2,
+                  cap: _f64_2, cap_color: _u8_2, z_near: ti.f64, z_span: ti.f64,
                   focal: ti.f64, cx: ti.f64, cy: ti.f64, ortho: ti.i32, image: _u8_3):
     n_sphere = sphere_center.shape[0]
     for py, px in ti.ndrange(zbuf.shape[0], zbuf.shape[1]):
@@ -457,6 +526,44 @@ def _shade_kernel(zbuf: _i64_2, sphere_center: _f64_2, sphere_radius: _f64_1, sp
                 for k in ti.static(range(3)):
                     base[k] = ti.cast(segment_color[s, k], ti.f64) / 255.0
             rgb = _lit(normal, base)
+        # Cap solids, blended over what lies behind them (one translucent layer: the nearest cap).
+        if cap.shape[0] > 0:
+            scene_z = 1.0e30
+            if key != ti.i64(_CLEAR_KEY):
+                scene_z = z_near + ti.cast(key >> _ID_BITS, ti.f64) / _DEPTH_SCALE * z_span
+            plane = _pixel_to_plane(px, py, focal, cx, cy)
+            o = ti.Vector([0.0, 0.0, 0.0])
+            d = ti.Vector([0.0, 0.0, 1.0])
+            if ortho:
+                o = ti.Vector([plane[0], plane[1], 0.0])
+            else:
+                d = ti.Vector([plane[0], plane[1], 1.0]).normalized()
+            best = ti.Vector([1.0e30, 0.0, 0.0, -1.0, 0.0])
+            best_cap = -1
+            for k in range(cap.shape[0]):
+                c = ti.Vector([cap[k, 0], cap[k, 1], cap[k, 2]])
+                a = ti.Vector([cap[k, 3], cap[k, 4], cap[k, 5]])
+                n1 = ti.Vector([cap[k, 9], cap[k, 10], cap[k, 11]])
+                n2 = ti.Vector([cap[k, 12], cap[k, 13], cap[k, 14]])
+                q = ti.Vector([cap[k, 15], cap[k, 16], cap[k, 17]])
+                cut = cap[k, 8] > 0.5
+                # A cut cap is the union of the two half-bodies left by the removed quadrant.
+                hit = _convex_entry(o, d, c, a, cap[k, 6], cap[k, 7], cut, n1, q)
+                if cut:
+                    other = _convex_entry(o, d, c, a, cap[k, 6], cap[k, 7], cut, n2, q)
+                    if other[4] > 0.5 and (hit[4] < 0.5 or other[0] < hit[0]):
+                        hit = other
+                if hit[4] > 0.5 and hit[0] < best[0]:
+                    best = hit
+                    best_cap = k
+            if best_cap >= 0:
+                cap_z = o[2] + best[0] * d[2]
+                if cap_z < scene_z:
+                    base = ti.Vector([0.0, 0.0, 0.0])
+                    for k in ti.static(range(3)):
+                        base[k] = ti.cast(cap_color[best_cap, k], ti.f64) / 255.0
+                    alpha = cap[best_cap, 18]
+                    rgb = alpha * _lit(ti.Vector([best[1], best[2], best[3]]), base) + (1.0 - alpha) * rgb
         for k in ti.static(range(3)):
             image[py, px, k] = ti.cast(rgb[k] * 255.0 + 0.5, ti.u8)
 
@@ -470,7 +577,48 @@ _COLOR_BY = {
     "radius": (lambda f: f.radius, "radius [mm]", 1e3),
 }
 SLICE_COLOR = (205, 205, 210)  # the slab's particles under its force chains
-CAP_PLATE_COLOR = (55, 65, 85)
+CAP_PLATE_COLOR = (105, 120, 150)  # steel blue-grey: the cap plates ...
+CAP_ALPHA = 0.55  # ... translucent, so the particles behind them stay visible
+GRIP_COLOR = (70, 82, 108)  # ... and their grips, opaque and darker (a grip is part of its cap)
+
+
+@dataclasses.dataclass(frozen=True)
+class CapSolid:
+    """A vertical disc drawn as a shaded, translucent solid (a cap plate).
+
+    center: (3,) middle of the disc [m]; radius, thickness [m]; color: RGB;
+    alpha: opacity in [0, 1]. cut: (sx, sy, axis_x, axis_y) removes the
+    quadrant sx (x - axis_x) > 0 and sy (y - axis_y) > 0 (the cut-away's, see
+    `cutaway_mask`), leaving the cut faces visible; None keeps the whole disc.
+    """
+
+    center: tuple[float, float, float]
+    radius: float
+    thickness: float
+    color: tuple[int, int, int] = (120, 130, 150)
+    alpha: float = 0.5
+    cut: tuple[float, float, float, float] | None = None
+
+
+def _cap_rows(caps: Sequence[CapSolid], camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Caps in view space as the shading kernel's (K, _CAP_COLS) float64 rows and (K, 3) uint8 colours."""
+    basis = camera.basis()
+    rows = np.zeros((len(caps), _CAP_COLS))
+    colours = np.zeros((len(caps), 3), dtype=np.uint8)
+    for k, cap in enumerate(caps):
+        centre = np.asarray(cap.center, float)
+        rows[k, 0:3] = camera.to_view(centre)
+        rows[k, 3:6] = basis @ [0.0, 0.0, 1.0]
+        rows[k, 6], rows[k, 7] = cap.radius, 0.5 * cap.thickness
+        if cap.cut is not None:
+            sx, sy, ax, ay = cap.cut
+            rows[k, 8] = 1.0
+            rows[k, 9:12] = basis @ [float(sx), 0.0, 0.0]  # keeps sx (x - ax) <= 0
+            rows[k, 12:15] = basis @ [0.0, float(sy), 0.0]  # ... or sy (y - ay) <= 0
+            rows[k, 15:18] = camera.to_view([ax, ay, centre[2]])
+        rows[k, 18] = float(np.clip(cap.alpha, 0.0, 1.0))
+        colours[k] = cap.color
+    return np.ascontiguousarray(rows), colours
 
 
 def particle_values(frame: Frame, color_by: str) -> np.ndarray:
@@ -513,8 +661,8 @@ class Renderer:
     def render(self, camera: Camera, *, sphere_center: np.ndarray | None = None,
                sphere_radius: np.ndarray | None = None, sphere_color: np.ndarray | None = None,
                segments: np.ndarray | None = None, segment_half_width_px: np.ndarray | None = None,
-               segment_color: np.ndarray | None = None) -> np.ndarray:
-        """Draw spheres and capsules (world coordinates) and return the shaded image.
+               segment_color: np.ndarray | None = None, caps: Sequence[CapSolid] = ()) -> np.ndarray:
+        """Draw spheres, capsules and translucent cap solids (world coordinates); return the shaded image.
 
         Args:
             camera: must have this renderer's width and height.
@@ -522,6 +670,8 @@ class Renderer:
                 sphere_color: (N, 3) uint8 RGB.
             segments: (S, 2, 3) float64 end points [m]; segment_half_width_px:
                 (S,) float64 half-width [px]; segment_color: (S, 3) uint8 RGB.
+            caps: vertical discs (`CapSolid`), shaded and blended with their
+                opacity over whatever lies behind them (the nearest one per pixel).
 
         Returns:
             (height, width, 3) uint8 RGB, no legend.
@@ -559,25 +709,19 @@ class Renderer:
         _clear_kernel(self._zbuf)
         _splat_spheres_kernel(centre, radius, focal, cx, cy, ortho, z_near, z_span, self._zbuf)
         _splat_segments_kernel(seg, half_width, n, focal, cx, cy, ortho, z_near, z_span, self._zbuf)
-        _shade_kernel(self._zbuf, centre, radius, colour, seg, half_width, seg_colour,
-                      focal, cx, cy, ortho, self._image)
+        cap_rows, cap_colour = _cap_rows(caps, camera)
+        _shade_kernel(self._zbuf, centre, radius, colour, seg, half_width, seg_colour, cap_rows, cap_colour,
+                      z_near, z_span, focal, cx, cy, ortho, self._image)
         return self._image.copy()
 
-    def _outline_segments(self, frame: Frame, keep: Callable[[np.ndarray], np.ndarray]
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Ring outlines and cap plates as segments, half-widths [px] and colours, filtered by `keep(midpoints)`.
-
-        A cap is drawn as a plate: its two faces (circles 4 % of the specimen
-        height apart, outside the specimen) joined by 48 edges around the rim.
-        """
-        rings = _polyline_segments(ring_outlines(frame))
-        caps = _cap_plates(frame)
-        seg = np.concatenate([rings, caps])
-        half_width = np.maximum(np.concatenate([np.full(len(rings), 0.9), np.full(len(caps), 1.6)])
-                                * self.line_scale, 0.5)
-        colour = np.concatenate([np.tile(RING_COLOR, (len(rings), 1)), np.tile(CAP_PLATE_COLOR, (len(caps), 1))])
-        mask = keep(seg.mean(axis=1))
-        return seg[mask], half_width[mask], colour[mask].astype(np.uint8)
+    def _ring_segments(self, frame: Frame, keep: Callable[[np.ndarray], np.ndarray]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ring outlines as segments, half-widths [px] and colours, filtered by `keep(midpoints)`."""
+        seg = _polyline_segments(ring_outlines(frame))
+        half_width = np.full(len(seg), max(0.9 * self.line_scale, 0.5))
+        colour = np.tile(np.asarray(RING_COLOR, np.uint8), (len(seg), 1))
+        mask = keep(seg.mean(axis=1)) if len(seg) else np.zeros(0, bool)
+        return seg[mask], half_width[mask], colour[mask]
 
     def render_cutaway(self, frame: Frame, camera: Camera, *, color_by: str = "displacement",
                        value_range: tuple[float, float] | None = None,
@@ -587,20 +731,25 @@ class Renderer:
         Particles are coloured by `color_by` ("displacement" or "velocity"
         magnitude, or "radius") with the viridis map over `value_range` [SI]
         (default: the range over all particles; give one range for every frame
-        of an animation so colours mean the same throughout). Rings and cap
-        plates outside the removed quadrant are drawn too; the legend adds the
-        title, the colour bar [mm or mm/s], a scale bar and the shear arrow.
-        Returns (height, width, 3) uint8.
+        of an animation so colours mean the same throughout). The caps are
+        translucent plates cut the same way, their grips (glued balls or ridge
+        pebbles) balls in the caps' colour; rings outside the removed quadrant
+        are drawn as outlines; the legend adds the title, the colour bar [mm or
+        mm/s], a scale bar and the shear arrow. Returns (height, width, 3) uint8.
         """
         values = particle_values(frame, color_by)
         _, label, unit = _COLOR_BY[color_by]
         lo, hi = value_range if value_range is not None else _data_range(values)
         keep = cutaway_mask(frame.position, camera, axis_xy=axis_xy)
-        seg, half_width, seg_colour = self._outline_segments(
-            frame, lambda p: cutaway_mask(p, camera, axis_xy=axis_xy))
-        image = self.render(camera, sphere_center=frame.position[keep], sphere_radius=frame.radius[keep],
-                            sphere_color=colormap(values[keep], lo, hi), segments=seg,
-                            segment_half_width_px=half_width, segment_color=seg_colour)
+        grips = cutaway_mask(frame.grip_position, camera, axis_xy=axis_xy)
+        seg, half_width, seg_colour = self._ring_segments(frame, lambda p: cutaway_mask(p, camera, axis_xy=axis_xy))
+        sx, sy = camera.removed_quadrant()
+        image = self.render(
+            camera, sphere_center=np.concatenate([frame.position[keep], frame.grip_position[grips]]),
+            sphere_radius=np.concatenate([frame.radius[keep], frame.grip_radius[grips]]),
+            sphere_color=np.concatenate([colormap(values[keep], lo, hi), _grip_colours(int(grips.sum()))]),
+            segments=seg, segment_half_width_px=half_width, segment_color=seg_colour,
+            caps=cap_solids(frame, cut=(sx, sy, *axis_xy)))
         if legend:
             image = annotate(image, title=frame_title(frame), bar=(lo * unit, hi * unit, label, "viridis"),
                              **_guides(frame, camera))
@@ -611,17 +760,20 @@ class Renderer:
                       particles: bool | None = None) -> np.ndarray:
         """The contact force network.
 
-        Each ball-ball contact is a capsule between the two centres whose pixel
-        half-width is 1.2 px x force / mean force (for 720 rows, clipped to
-        [0.6, 7] px; scaled with the image height but never below 0.5 px) and
-        whose colour follows the "force" map over `force_range` [N] (default 0
-        to the largest force). `strong_only` keeps the contacts above the mean
-        force (the strong chains). Rings and cap plates are drawn in grey.
-        `slab_half_width` [m] keeps only contacts whose midpoint lies within
-        |y| <= it (the paper's Fig. 11 slice, y = -2 to 2 mm), and by default
-        (`particles`) draws the particles whose centres lie in the slab in pale
-        grey under the chains; the colour range still spans every contact so
-        slices of a run compare. Returns (height, width, 3) uint8.
+        Each ball-ball contact is a capsule between the two centres whose colour
+        follows the "force" map over `force_range` [N] and whose pixel
+        half-width is 1.2 px x force / (top of the range / `FORCE_RANGE_MEANS`)
+        (for 720 rows, clipped to [0.6, 7] px; scaled with the image height but
+        never below 0.5 px): both are fixed by the range, so give one range for
+        every frame of a run and a colour and a width mean the same force
+        throughout. Default range: 0 to the frame's largest force (one frame
+        only). `strong_only` keeps the contacts above the frame's mean force
+        (the strong chains). The caps are translucent plates, rings grey
+        outlines. `slab_half_width` [m] keeps only contacts whose midpoint
+        lies within |y| <= it (the paper's Fig. 11 slice, y = -2 to 2 mm), and
+        by default (`particles`) draws the particles whose centres lie in the
+        slab in pale grey under the chains, and the slab's cap grips in the
+        caps' colour. Returns (height, width, 3) uint8.
         """
         force = frame.contact_force
         lo, hi = force_range if force_range is not None else (0.0, float(np.max(force, initial=0.0)))
@@ -631,17 +783,18 @@ class Renderer:
         if slab_half_width is not None:
             keep &= np.abs(segments[:, :, 1].mean(axis=1)) <= slab_half_width
         segments, force = segments[keep], force[keep]
-        mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
-        if strong_only:
-            mean = mean_all  # widths relative to the mean of all contacts, as without the filter
+        reference = hi / FORCE_RANGE_MEANS if hi > 0 else 1.0
         # Never below half a pixel, so that weak contacts stay visible in small images.
-        half_width = np.maximum(np.clip(1.2 * force / mean, 0.6, 7.0) * self.line_scale, 0.5)
-        outline, outline_width, outline_colour = self._outline_segments(frame, lambda p: np.ones(len(p), bool))
+        half_width = np.maximum(np.clip(1.2 * force / reference, 0.6, 7.0) * self.line_scale, 0.5)
+        outline, outline_width, outline_colour = self._ring_segments(frame, lambda p: np.ones(len(p), bool))
         centres = radii = colours = None
         if slab_half_width is not None and (particles is None or particles):
             inside = np.abs(frame.position[:, 1]) <= slab_half_width
-            centres, radii = frame.position[inside], frame.radius[inside]
-            colours = np.tile(np.asarray(SLICE_COLOR, np.uint8), (len(radii), 1))
+            grips = np.abs(frame.grip_position[:, 1]) <= slab_half_width
+            centres = np.concatenate([frame.position[inside], frame.grip_position[grips]])
+            radii = np.concatenate([frame.radius[inside], frame.grip_radius[grips]])
+            colours = np.concatenate([np.tile(np.asarray(SLICE_COLOR, np.uint8), (int(inside.sum()), 1)),
+                                      _grip_colours(int(grips.sum()))])
             # Chains in front of their own balls: move them towards the eye by a specimen radius
             # (an orthographic side view is unchanged by a shift along its view axis).
             forward = camera.basis()[2]
@@ -649,7 +802,9 @@ class Renderer:
         image = self.render(camera, sphere_center=centres, sphere_radius=radii, sphere_color=colours,
                             segments=np.concatenate([segments, outline]),
                             segment_half_width_px=np.concatenate([half_width, outline_width]),
-                            segment_color=np.concatenate([colormap(force, lo, hi, name="force"), outline_colour]))
+                            segment_color=np.concatenate([colormap(force, lo, hi, name="force"), outline_colour]),
+                            # Fainter caps over the 3-D network, so chains seen through the top one keep their colour.
+                            caps=cap_solids(frame, alpha=CAP_ALPHA if slab_half_width is not None else 0.25))
         if legend:
             what = "strong chains (above the mean force)" if strong_only else "all contacts"
             if slab_half_width is not None:
@@ -659,15 +814,20 @@ class Renderer:
         return image
 
 
-def _cap_plates(frame: Frame, n_segments: int = 48) -> np.ndarray:
-    """Cap plates as segments (S, 2, 3) [m]: two faces per cap, outside the specimen, and rim edges."""
-    thickness = 0.04 * max(frame.specimen_height, 1e-9)
-    outlines = cap_outlines(frame, n_segments)  # row 0 bottom, row 1 top
-    faces = [outlines[0], outlines[0] - [0.0, 0.0, thickness], outlines[1], outlines[1] + [0.0, 0.0, thickness]]
-    segments = [_polyline_segments(np.stack(faces))]
-    for inner, outer in ((faces[0], faces[1]), (faces[2], faces[3])):
-        segments.append(np.stack([inner[:-1], outer[:-1]], axis=1))
-    return np.concatenate(segments)
+FORCE_RANGE_MEANS = 5.0
+"""The top of a force range stands for this many mean contact forces: a force of hi / 5 is drawn
+1.2 px wide (the width a mean contact had when widths followed each frame's mean)."""
+
+
+def _grip_colours(count: int) -> np.ndarray:
+    return np.tile(np.asarray(GRIP_COLOR, np.uint8), (count, 1))
+
+
+def cap_solids(frame: Frame, *, cut: tuple[float, float, float, float] | None = None,
+               alpha: float = CAP_ALPHA) -> list[CapSolid]:
+    """The frame's two cap plates (`tdem.viz.frame.cap_plates`) as translucent `CapSolid`s, optionally cut."""
+    return [CapSolid(center=tuple(float(v) for v in plate.center), radius=plate.radius, thickness=plate.thickness,
+                     color=CAP_PLATE_COLOR, alpha=alpha, cut=cut) for plate in cap_plates(frame)]
 
 
 def _nice_length(target: float) -> float:
@@ -685,7 +845,7 @@ def _guides(frame: Frame, camera: Camera) -> dict:
     The scale bar (1, 2 or 5 x 10^k mm, about a quarter of the specimen
     diameter) is measured at the specimen axis (exact for an orthographic
     camera); the arrow points along +x (the shear direction) as it appears at the bottom cap, centred in
-    the band under the specimen.
+    the band under the specimen (`tdem.viz.frames.frame_cameras` leaves 12 % of the height free there).
     """
     radius, height = frame.specimen_radius, max(frame.specimen_height, 1e-9)
     bottom = np.asarray(frame.cap_bottom_position, float)
@@ -698,9 +858,9 @@ def _guides(frame: Frame, camera: Camera) -> dict:
     ends = camera.project(np.stack([bottom, bottom + [radius, 0.0, 0.0]]))
     direction = ends[1] - ends[0]
     direction = direction / (np.linalg.norm(direction) or 1.0)
-    middle = np.array([0.5 * camera.width, 0.9 * camera.height])
+    middle = np.array([0.5 * camera.width, 0.935 * camera.height])
     half = 0.1 * camera.width * direction
-    half = half * min(1.0, 0.04 * camera.height / max(abs(half[1]), 1e-9))  # stay inside the band
+    half = half * min(1.0, 0.025 * camera.height / max(abs(half[1]), 1e-9))  # stay inside the band
     start, end = middle - half, middle + half
     return {"scale": (scale_px, f"{length * 1e3:g} mm"), "arrow": (tuple(start), tuple(end), "shear (+x)")}
 
