@@ -358,12 +358,27 @@ def frame_color_range(config: Config, spec, color_by: str) -> tuple[float, float
     return 0.0, strain * height
 
 
+def frame_force_range(config: Config, spec) -> tuple[float, float] | None:
+    """The normal-force range [N] of live force frames and rerun's force network, fixed for the whole run.
+
+    viz.force_range when given; otherwise 0 to 4 sigma d^2, sigma the largest
+    stage stress of the config and d the mean diameter of the specimen's balls
+    (tdem.viz.frames.force_range_for_stress). None without a specimen.
+    """
+    if spec is None:
+        return None
+    from .viz.frames import config_force_range
+
+    return config_force_range(config, 2.0 * float(np.mean(spec.target_radius)))
+
+
 def _viz_sinks(config, out: Path, spec, recorder, *, rrd_name: str) -> list:
     """rerun and PNG-frame sinks from ``config.viz`` (the flags are viz.* overrides), each guarded."""
     from .sinks import GuardedSink, VizSink
 
     viz = config.viz
     sinks = []
+    force_range = frame_force_range(config, spec)
     if viz.rerun != "none":
         try:
             from .viz.rerun_log import RerunLogger
@@ -371,7 +386,7 @@ def _viz_sinks(config, out: Path, spec, recorder, *, rrd_name: str) -> list:
             logger = RerunLogger(out, mode=viz.rerun, url=viz.rerun_url or None, port=viz.rerun_port,
                                  color_by=viz.color_by, forces=viz.forces, specimen_radius=spec.radius,
                                  specimen_height=spec.mould_height, filename=rrd_name,
-                                 serve_linger_s=viz.serve_linger)
+                                 serve_linger_s=viz.serve_linger, force_range=force_range)
         except Exception as err:  # noqa: BLE001 - a viewer problem never stops the run
             print(f"tdem: warning: rerun logging could not start ({type(err).__name__}: {err}); "
                   "running without it", file=sys.stderr)
@@ -387,7 +402,7 @@ def _viz_sinks(config, out: Path, spec, recorder, *, rrd_name: str) -> list:
         frame_color = viz.color_by if viz.color_by in ("displacement", "velocity") else "displacement"
         frames = FrameWriter(out, every=1, resolution=tuple(viz.resolution), color_by=frame_color,
                              views=viz.frame_views, color_range=frame_color_range(config, spec, frame_color),
-                             forces=viz.frame_forces)
+                             force_range=force_range, forces=viz.frame_forces)
         sink = GuardedSink(VizSink(frames, recorder, viz.frame_every), "PNG frames")
         sink.checkpoint_key = "frames"
         sinks.append(sink)

@@ -178,7 +178,8 @@ def test_the_strain_shown_is_the_strain_stored_on_a_circle_path_and_viz_flags_ar
         dead = f"rerun+http://127.0.0.1:{probe.getsockname()[1]}/proxy"
     # The command as a user runs it (stderr not a terminal: plain lines; warnings as printed).
     done = subprocess.run([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out), "--frame-every",
-                           "100000", "--log-every", "7", "--rerun", "connect", dead],
+                           "1500", "--log-every", "7", "--rerun", "connect", dead,
+                           "--set", "viz.resolution=[200, 120]", "--set", 'viz.frame_views=["forces", "slice"]'],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     err = done.stderr
@@ -198,8 +199,18 @@ def test_the_strain_shown_is_the_strain_stored_on_a_circle_path_and_viz_flags_ar
     # Half a circle of amplitude 1 %: the stored magnitude ends near 2 %, where the projection is ~0.
     assert max(shown.values()) > 1.5
     assert "summary:" in err and "peak tau/sigma_v" in err
-    assert stored.viz.frame_every == 100000 and stored.viz.log_every == 7
+    assert stored.viz.frame_every == 1500 and stored.viz.log_every == 7
     assert stored.viz.rerun == "connect" and stored.viz.rerun_url == dead
+    # Live force frames keep one colour and width scale for the whole run (generation at 5 kPa to shear
+    # at 50 kPa): the colour bar and its labels are the same in every frame.
+    import imageio.v3 as iio
+
+    for view in ("forces", "slice"):
+        frames = sorted((out / "frames").glob(f"{view}_*.png"))
+        assert len(frames) >= 4, frames
+        bars = [iio.imread(path)[25:100, 160:] for path in frames]  # right fifth, below the titles
+        for bar in bars[1:]:
+            np.testing.assert_array_equal(bar, bars[0])
 
 
 def test_viz_flags_are_checked_as_config_keys_and_name_the_flag(tmp_path, capsys):

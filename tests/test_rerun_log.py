@@ -302,3 +302,66 @@ def test_serve_binds_localhost_off_the_viewer_port_and_a_client_of_the_printed_u
         server.close()
     assert received, "the client of the printed URL received no particles"
     np.testing.assert_allclose(received[0], frames[2].position, rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------- caps, grips, one force scale
+
+
+def test_caps_are_translucent_cylinders_and_grips_points_moving_with_their_cap(tmp_path):
+    from tdem.viz.frame import CAP_THICKNESS
+
+    logger = RerunLogger(tmp_path)
+    frames = [dataclasses.replace(example_frame(n=20, seed=k, step=step, grips=True),
+                                  cap_bottom_position=np.array([0.001 * k, 0.0, 0.0]))
+              for k, step in enumerate((0, 50))]
+    # The bottom cap's grips move with it (tdem.grips: a grip is its cap's point plus a fixed offset).
+    bottom = frames[1].grip_position[:, 2] < 0.01
+    moved = frames[1].grip_position.copy()
+    moved[bottom, 0] += 0.001
+    frames[1] = dataclasses.replace(frames[1], grip_position=moved)
+    for frame in frames:
+        logger.log(frame)
+    logger.close()
+    data = chunks(logger.path)
+    thickness = CAP_THICKNESS * frames[0].specimen_radius
+    for frame in frames:
+        (centres,) = rows_at_step(data, "/world/caps", "Cylinders3D:centers", frame.step)
+        # Two plates outside the specimen: under the bottom cap (shifted by the shear) and over the top one.
+        np.testing.assert_allclose(centres, [[frame.cap_bottom_position[0], 0.0, -0.5 * thickness],
+                                             [0.0, 0.0, frame.cap_top_z + 0.5 * thickness]], rtol=1e-6, atol=1e-9)
+        (positions,) = rows_at_step(data, "/world/grips", "Points3D:positions", frame.step)
+        assert len(positions) == frame.grip_count > 100
+        np.testing.assert_allclose(positions, frame.grip_position, rtol=1e-6)
+    (radii,) = rows_at_step(data, "/world/caps", "Cylinders3D:radii", 0)
+    (lengths,) = rows_at_step(data, "/world/caps", "Cylinders3D:lengths", 0)
+    (colours,) = rows_at_step(data, "/world/caps", "Cylinders3D:colors", 0)
+    (fill,) = rows_at_step(data, "/world/caps", "Cylinders3D:fill_mode", 0)
+    assert radii == pytest.approx([frames[0].specimen_radius] * 2) and lengths == pytest.approx([thickness] * 2)
+    assert all(0 < (c & 0xFF) < 255 for c in colours)  # RGBA packed: translucent
+    assert fill == [4]  # FillMode.TransparentFillMajorWireframe: solid translucent plates, edges marked
+    # Flat caps: no grips entity at all.
+    flat = RerunLogger(tmp_path / "flat")
+    log_frames(flat, n=10, steps=(0,))
+    assert "/world/grips" not in {c.entity_path for c in chunks(flat.path)}
+
+
+def test_force_colours_and_radii_follow_one_range_for_the_whole_recording(tmp_path):
+    from tdem.viz.render import colormap
+
+    first = example_frame(n=30, seed=1, step=0)
+    second = dataclasses.replace(example_frame(n=30, seed=1, step=1), contact_force=3.0 * first.contact_force)
+    for name, force_range, top in (("given", (0.0, 20.0), 20.0), ("first", None, first.contact_force.max())):
+        logger = RerunLogger(tmp_path / name, force_range=force_range)
+        for frame in (first, second):
+            logger.log(frame)
+        logger.close()
+        data = chunks(logger.path)
+        for frame in (first, second):
+            (colours,) = rows_at_step(data, "/world/forces", "LineStrips3D:colors", frame.step)
+            rgb = np.array([[(c >> 24) & 0xFF, (c >> 16) & 0xFF, (c >> 8) & 0xFF] for c in colours])
+            np.testing.assert_array_equal(rgb, colormap(frame.contact_force, 0.0, top, name="force"))
+            (legend,) = rows_at_step(data, "/legend", "TextDocument:text", frame.step)
+            assert f"normal force 0 to {top:.3g} N" in legend[0]
+        radii = [np.array(rows_at_step(data, "/world/forces", "LineStrips3D:radii", s)[0]) for s in (0, 1)]
+        # Forces 3 x as large are drawn thicker (up to the cap at 3 x the base), not re-scaled to look the same.
+        assert np.all(radii[1] >= radii[0] - 1e-9) and np.mean(radii[1]) > 1.5 * np.mean(radii[0])

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tdem.viz.frame import Frame, cap_outlines, ring_outlines
+from tdem.viz.frame import Frame, cap_plates, ring_outlines
 from tdem.viz.render import Camera, colormap
 
 MODES = ("save", "serve", "connect")
@@ -61,7 +61,8 @@ _SERIES_COLORS = [(214, 39, 40), (31, 119, 180), (44, 160, 44), (148, 103, 189)]
 _STAGE_PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40),
                   (148, 103, 189), (140, 86, 75), (227, 119, 194), (127, 127, 127)]
 _RING_COLOR = (150, 150, 150)
-_CAP_COLOR = (70, 70, 70)
+_CAP_COLOR = (105, 120, 150, 110)  # translucent steel blue-grey plates (RGBA), as in the PNG frames
+_GRIP_COLOR = (70, 82, 108)  # the caps' grips, opaque and darker
 
 
 _HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
@@ -112,9 +113,12 @@ def _polar_curve(bin_deg: np.ndarray, value: np.ndarray) -> np.ndarray:
 class RerunLogger:
     """Log `Frame`s to Rerun on the timelines "step" (sequence) and "sim_time" (duration [s]).
 
-    Entities: `/world/particles` (Points3D), `/world/rings` and `/world/caps`
-    (closed LineStrips3D outlines), `/world/forces` (LineStrips3D, one strip per
-    contact, radius proportional to force / mean force), `/rose/force/bar` and
+    Entities: `/world/particles` (Points3D), `/world/rings` (closed LineStrips3D
+    outlines), `/world/caps` (two translucent Cylinders3D plates outside the
+    specimen, the bottom one offset by the shear), `/world/grips` (Points3D,
+    the caps' glued balls or ridge pebbles, logged only when there are any),
+    `/world/forces` (LineStrips3D, one strip per contact, radius and colour by
+    force over a fixed `force_range`), `/rose/force/bar` and
     `/rose/density/bar` (BarChart over bin centres [deg]), `/rose/polar/force`
     (LineStrips2D) and `/plots/<name>` (Scalars) for each `Frame.scalars` entry.
 
@@ -126,6 +130,9 @@ class RerunLogger:
         color_by: particle colours from "displacement" or "velocity" magnitude
             (viridis, per-frame range) or one colour per "stage".
         forces: "all" contacts, only those "above_mean" force, or "none".
+        force_range: (lo, hi) [N] of the force network's colours and radii, the
+            same for every frame (the run's `viz.force_range` or its default);
+            None: fixed at the first frame logged from its largest force.
         specimen_radius, specimen_height: [m] frame the default 3D view; when
             omitted, the first logged frame supplies them.
         connect_timeout_s: TCP probe timeout for "connect" [s].
@@ -143,7 +150,8 @@ class RerunLogger:
                  specimen_height: float | None = None, connect_timeout_s: float = 1.0,
                  recording_id: str | None = None, application_id: str = "tdem", filename: str = "tdem.rrd",
                  close_timeout_s: float = 3.0, serve_linger_s: float = 0.0,
-                 color_range: tuple[float, float] | None = None):
+                 color_range: tuple[float, float] | None = None,
+                 force_range: tuple[float, float] | None = None):
         import rerun as rr
 
         if mode not in MODES:
@@ -168,6 +176,7 @@ class RerunLogger:
         self._in_shear = False
         self._frame_size = (specimen_radius, specimen_height) if self._has_eye else None
         self.color_range = color_range
+        self.force_range = None if force_range is None else (float(force_range[0]), float(force_range[1]))
         self.linger_s = 0.0  # set below for a live server: how long it stays up after the run [s]
 
         self._rec = rr.RecordingStream(application_id, recording_id=recording_id)
@@ -221,7 +230,7 @@ class RerunLogger:
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
-                    rrb.Spatial3DView(origin="/world", name="specimen (particles, rings, caps, forces)",
+                    rrb.Spatial3DView(origin="/world", name="specimen (particles, rings, caps and grips, forces)",
                                       background=[255, 255, 255], eye_controls=eye),
                     rrb.TextDocumentView(origin="/legend", name="legend"),
                     row_shares=[6, 1],
@@ -312,8 +321,14 @@ class RerunLogger:
         if frame.ring_position.shape[0]:
             rec.log("/world/rings", rr.LineStrips3D(ring_outlines(frame).astype(np.float32),
                                                     radii=line_radius, colors=_RING_COLOR))
-        rec.log("/world/caps", rr.LineStrips3D(cap_outlines(frame).astype(np.float32),
-                                               radii=1.5 * line_radius, colors=_CAP_COLOR))
+        plates = cap_plates(frame)
+        rec.log("/world/caps", rr.Cylinders3D(
+            centers=np.array([p.center for p in plates], np.float32), radii=[p.radius for p in plates],
+            lengths=[p.thickness for p in plates], colors=_CAP_COLOR, fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
+            labels=["bottom cap", "top cap"]))
+        if frame.grip_count:
+            rec.log("/world/grips", rr.Points3D(frame.grip_position.astype(np.float32),
+                                                radii=frame.grip_radius.astype(np.float32), colors=_GRIP_COLOR))
         force_range = self._log_forces(frame)
         if frame.rose_bin_deg.shape[0]:
             rec.log("/rose/force/bar", rr.BarChart(frame.rose_mean_force, abscissa=frame.rose_bin_deg,
@@ -359,23 +374,30 @@ class RerunLogger:
         return text
 
     def _log_forces(self, frame: Frame) -> tuple[float, float] | None:
-        """Contact segments, radius 0.05 x median particle radius x force / mean (0.3 to 3 x) [m].
+        """Contact segments coloured over `force_range`, radius 0.05 x median particle radius x force /
+        (top of the range / 5) (0.3 to 3 x) [m].
 
-        Thin enough that the balls stay readable; returns the colour range [N] (None when not logged).
+        Thin enough that the balls stay readable; colour and radius mean the
+        same force in every frame. Returns the range [N] (None when not logged).
         """
+        from tdem.viz.render import FORCE_RANGE_MEANS
+
         rr = self._rr
         force = frame.contact_force
         if self.forces == "none":
             return None
+        if self.force_range is None:  # fixed once, so that later frames compare with the first
+            self.force_range = (0.0, float(np.max(force, initial=0.0)) or 1.0)
+        lo, hi = self.force_range
         mean = float(np.mean(force)) if force.size and np.mean(force) > 0 else 1.0
         keep = force > mean if self.forces == "above_mean" else np.ones(force.shape, dtype=bool)
         base = 0.05 * float(np.median(frame.radius)) if frame.particle_count else 1e-4
-        top = float(np.max(force, initial=0.0))
+        reference = hi / FORCE_RANGE_MEANS
         self._rec.log("/world/forces", rr.LineStrips3D(
             frame.contact_segments[keep].astype(np.float32),
-            radii=(base * np.clip(force[keep] / mean, 0.3, 3.0)).astype(np.float32),
-            colors=colormap(force[keep], 0.0, top, name="force")))
-        return 0.0, top
+            radii=(base * np.clip(force[keep] / reference, 0.3, 3.0)).astype(np.float32),
+            colors=colormap(force[keep], lo, hi, name="force")))
+        return lo, hi
 
     def flush(self) -> None:
         """Everything logged so far to the file and the server (a lingering ``serve`` calls this)."""
