@@ -303,10 +303,10 @@ def force_range_for_stress(stress: float, mean_diameter: float) -> tuple[float, 
     pi d^2 p / (Z (1 - n)) (p the mean stress, Z the coordination number, n
     the porosity), of order sigma d^2; in the quick case it is 0.5 sigma d^2
     after consolidation and 0.6 to 0.9 sigma d^2 through shear, where the
-    99th percentile reaches 3.1 to 3.9 sigma d^2. So the top of the range is
-    where the strongest 1 % of contacts of the sheared specimen lie, and the
-    weak forces of the earlier stages read as weak. Fixed before the run
-    starts, so every live frame of a run uses it.
+    99th percentile grows from 2.4 sigma d^2 at 4 % strain to 3.9 at 20 %.
+    So the top of the range is where the strongest 1 % of contacts of the
+    sheared specimen lie, and the weak forces of the earlier stages read as
+    weak. Fixed before the run starts, so every live frame of a run uses it.
     """
     top = FORCE_RANGE_STRESS_FACTOR * float(stress) * float(mean_diameter) ** 2
     return (0.0, top) if top > 0 else (0.0, 1.0)
