@@ -520,3 +520,19 @@ def test_render_animate_without_imageio_ffmpeg_writes_a_gif(tmp_path, capsys, mo
     for view in ("cutaway", "slice"):
         assert not (tmp_path / f"{view}.mp4").exists()
         assert iio.imread(tmp_path / f"{view}.gif", index=None).shape[:3] == (3, 90, 160)
+
+
+def test_cap_plates_sit_behind_the_grips_also_while_the_planes_stand_in_front_of_them():
+    from tdem.viz.frame import CAP_THICKNESS, cap_plates
+
+    frame = example_frame(n=10, grips=True)  # grips resting on the faces z = 0 and z = 20 mm
+    bottom, top = cap_plates(frame)
+    assert (bottom.face_z, top.face_z) == (0.0, pytest.approx(SPECIMEN_HEIGHT))
+    thickness = CAP_THICKNESS * SPECIMEN_RADIUS
+    assert bottom.center[2] == pytest.approx(-0.5 * thickness) and top.center[2] == pytest.approx(0.02 + 0.5 * thickness)
+    # Generating: each plane held 2 mm in front of its grips, which stay on the faces.
+    held = dataclasses.replace(frame, cap_bottom_position=np.array([0.0, 0.0, 0.002]), cap_top_z=0.018)
+    bottom, top = cap_plates(held)
+    assert bottom.face_z == pytest.approx(0.0) and top.face_z == pytest.approx(SPECIMEN_HEIGHT)
+    flat = dataclasses.replace(held, grip_position=np.zeros((0, 3)), grip_radius=np.zeros(0))
+    assert [p.face_z for p in cap_plates(flat)] == [pytest.approx(0.002), pytest.approx(0.018)]

@@ -192,11 +192,23 @@ def cap_plates(frame: Frame) -> tuple[CapPlate, CapPlate]:
     """(bottom, top) cap plates: discs of `specimen_radius`, `CAP_THICKNESS` x radius thick, outside the specimen.
 
     The bottom one is centred under `cap_bottom_position` (so it shows the shear
-    offset), the top one on the z axis, which the top cap never leaves.
+    offset), the top one on the z axis, which the top cap never leaves. A cap
+    with grips is drawn from the face its grips rest on (the grips below the
+    specimen's mid-height are the bottom cap's): while generating, the cap's
+    plane stands in front of its grips (README: Caps that grip), and the plate
+    stays behind them.
     """
     thickness = CAP_THICKNESS * frame.specimen_radius
     bottom = np.asarray(frame.cap_bottom_position, float)
-    return (CapPlate(center=bottom - [0.0, 0.0, 0.5 * thickness], radius=frame.specimen_radius,
-                     thickness=thickness, face_z=float(bottom[2])),
-            CapPlate(center=np.array([0.0, 0.0, frame.cap_top_z + 0.5 * thickness]), radius=frame.specimen_radius,
-                     thickness=thickness, face_z=frame.cap_top_z))
+    low, high = float(bottom[2]), frame.cap_top_z
+    if frame.grip_count:
+        z, r = frame.grip_position[:, 2], frame.grip_radius
+        below = z < 0.5 * (low + high)
+        if below.any():
+            low = min(low, float(np.min(z[below] - r[below])))
+        if (~below).any():
+            high = max(high, float(np.max(z[~below] + r[~below])))
+    return (CapPlate(center=np.array([bottom[0], bottom[1], low - 0.5 * thickness]), radius=frame.specimen_radius,
+                     thickness=thickness, face_z=low),
+            CapPlate(center=np.array([0.0, 0.0, high + 0.5 * thickness]), radius=frame.specimen_radius,
+                     thickness=thickness, face_z=high))
