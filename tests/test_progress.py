@@ -220,13 +220,16 @@ def test_viz_flags_are_checked_as_config_keys_and_name_the_flag(tmp_path, capsys
                          (["--log-every", "-5"], "--log-every (viz.log_every): must be > 0"),
                          (["--serve-linger", "-1"], "--serve-linger (viz.serve_linger): must be >= 0"),
                          (["--frame-every", "-3"], "--frame-every (viz.frame_every): must be >= 0"),
-                         (["--color-range", "3,1"], "--color-range: must be LO,HI with 0 <= LO < HI")):
+                         (["--color-range", "3,1"], "--color-range: must be LO,HI with 0 <= LO < HI"),
+                         (["--force-range", "0,-2"], "--force-range: must be LO,HI with 0 <= LO < HI")):
         assert cli.main(["run", "--out", str(tmp_path / "o"), *flags]) == 2
         assert words in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     # `tdem config` shows a --set viz key as a run would store it.
     assert cli.main(["config", "--set", "viz.frame_every=250"]) == 0
     assert "frame_every = 250" in capsys.readouterr().out
+    assert cli.main(["config", "--set", "viz.force_range=[2.0, 1.0]"]) == 2
+    assert "viz.force_range: must be [0, 0] (automatic) or [lo, hi] with 0 <= lo < hi" in capsys.readouterr().err
 
 
 def test_version_and_one_line_warnings(capsys):
