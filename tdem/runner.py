@@ -402,7 +402,7 @@ def _viz_sinks(config, out: Path, spec, recorder, *, rrd_name: str) -> list:
         frame_color = viz.color_by if viz.color_by in ("displacement", "velocity") else "displacement"
         frames = FrameWriter(out, every=1, resolution=tuple(viz.resolution), color_by=frame_color,
                              views=viz.frame_views, color_range=frame_color_range(config, spec, frame_color),
-                             force_range=force_range, forces=viz.frame_forces)
+                             force_range=force_range, forces=viz.frame_forces, height=spec.mould_height)
         sink = GuardedSink(VizSink(frames, recorder, viz.frame_every), "PNG frames")
         sink.checkpoint_key = "frames"
         sinks.append(sink)

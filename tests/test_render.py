@@ -536,3 +536,32 @@ def test_cap_plates_sit_behind_the_grips_also_while_the_planes_stand_in_front_of
     assert bottom.face_z == pytest.approx(0.0) and top.face_z == pytest.approx(SPECIMEN_HEIGHT)
     flat = dataclasses.replace(held, grip_position=np.zeros((0, 3)), grip_radius=np.zeros(0))
     assert [p.face_z for p in cap_plates(flat)] == [pytest.approx(0.002), pytest.approx(0.018)]
+
+
+def test_the_frames_show_the_whole_gripped_specimen_while_its_planes_stand_in_front_of_the_grips(tmp_path):
+    from viz_helpers import grip_layer
+
+    # Generating with grips (a 22 mm x 10 mm mould, as in tests/test_grips.py): the planes 2 mm in front of
+    # the grips, which rest on the faces 10 mm apart.
+    grips, radii = grip_layer(spacing=0.003, radius=0.001, top_z=0.010, face_radius=0.011)
+    held = dataclasses.replace(sphere_frame([[0.0, 0.0, 0.005]], 0.001, specimen_radius=0.011, height=0.008),
+                               cap_bottom_position=np.array([0.0, 0.0, 0.002]), grip_position=grips,
+                               grip_radius=radii)
+    from tdem.viz.frames import frame_cameras, specimen_extent
+
+    assert held.specimen_height == pytest.approx(0.006) and specimen_extent(held) == pytest.approx(0.010)
+    writer = FrameWriter(tmp_path, resolution=(64, 36), views=("slice",))
+    writer.write(held)
+    # The cameras frame the 10 mm between the grips' faces, not the 6 mm between the held planes.
+    assert (writer.camera, writer._side_camera) == frame_cameras(0.011, specimen_extent(held), (64, 36))
+    reach = held.grip_radius[:, None] * [0.0, 0.0, 1.0]
+    for camera in (writer.camera, writer._side_camera):
+        rows = camera.project(np.concatenate([held.grip_position + reach, held.grip_position - reach]))[:, 1]
+        assert rows.min() > 0.08 * 36 and rows.max() < 0.9 * 36  # every grip inside the picture, off the legend
+    # A taller height to frame (the mould's, from the runner) is taken; the specimen's own never narrows it.
+    taller = FrameWriter(tmp_path / "taller", resolution=(64, 36), views=("slice",), height=0.012)
+    taller.write(held)
+    assert (taller.camera, taller._side_camera) == frame_cameras(0.011, 0.012, (64, 36))
+    lower = FrameWriter(tmp_path / "lower", resolution=(64, 36), views=("slice",), height=0.004)
+    lower.write(held)
+    assert lower.camera == writer.camera

@@ -129,6 +129,18 @@ def iter_snapshot_frames(results_path: str | Path) -> Iterator[Frame]:
 
 # ----------------------------------------------------------------------------- PNG sink
 
+def specimen_extent(frame: Frame) -> float:
+    """Height between the two cap faces [m], a gripped cap's face being the one its grips rest on.
+
+    While a gripped specimen is generated, the planes stand in front of the
+    grips, so the cap-to-cap height understates what the frames must show.
+    """
+    from tdem.viz.frame import cap_plates
+
+    bottom, top = cap_plates(frame)
+    return top.face_z - bottom.face_z
+
+
 def frame_cameras(radius: float, height: float, resolution: tuple[int, int]):
     """(perspective, side) cameras of the frames for a specimen of `radius` and `height` [m] on z = 0.
 
@@ -177,12 +189,14 @@ class FrameWriter:
             for every frame (`force_range_for_stress` gives the run's default);
             None: fixed at the first frame written from its largest force.
         forces: "above_mean" (the strong chains) or "all" contacts in the force view.
+        height: specimen height [m] the cameras frame, e.g. the mould's, when it is
+            more than the first frame's cap-to-cap extent (`specimen_extent`).
     """
 
     def __init__(self, out_dir: str | Path, every: int = 1, resolution: tuple[int, int] = (1280, 720),
                  views: Sequence[str] = VIEWS, *, camera=None, color_by: str = "displacement",
                  color_range: tuple[float, float] | None = None, force_range: tuple[float, float] | None = None,
-                 forces: str = "above_mean"):
+                 forces: str = "above_mean", height: float | None = None):
         unknown = set(views) - set(VIEWS)
         if unknown:
             raise ValueError(f"unknown views {sorted(unknown)}; choose from {VIEWS}")
@@ -199,6 +213,7 @@ class FrameWriter:
         if forces not in ("all", "above_mean"):
             raise ValueError(f"forces must be 'all' or 'above_mean', got {forces!r}")
         self.forces = forces
+        self.height = height
         self.paths: dict[str, list[Path]] = {view: [] for view in self.views}
         self._renderer = None
         self._side_camera = None
@@ -213,7 +228,8 @@ class FrameWriter:
         if self._renderer is None:
             self._renderer = Renderer(*self.resolution)
         if self.camera is None or self._side_camera is None:
-            perspective, side = frame_cameras(frame.specimen_radius, frame.specimen_height, self.resolution)
+            height = max(specimen_extent(frame), self.height or 0.0)
+            perspective, side = frame_cameras(frame.specimen_radius, height, self.resolution)
             self.camera = self.camera or perspective
             self._side_camera = self._side_camera or side
         if self.force_range is None:  # fixed once, so that later frames compare with the first
@@ -382,15 +398,15 @@ def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution:
         steps = snapshot_steps(h5)
         if not steps:
             raise ValueError(f"{results} has no /snapshots")
-        attrs = [h5["snapshots"][str(s)].attrs for s in steps]
-        radius = max(float(a["specimen_radius"]) for a in attrs)
-        height = max(float(a["cap_top_z"]) - float(np.asarray(a["cap_bottom_position"])[2]) for a in attrs)
+        radius = max(float(h5["snapshots"][str(s)].attrs["specimen_radius"]) for s in steps)
+    height = max(specimen_extent(frame) for frame in iter_snapshot_frames(results))
     camera, _ = frame_cameras(radius, height, resolution)
     particle_range, largest_force = value_ranges(results, color_by)
     force_range = force_range or stored_force_range(results) or largest_force
     # every=1: each stored snapshot is wanted, whatever the spacing of their steps.
     writer = FrameWriter(run_dir, every=1, resolution=resolution, views=views, camera=camera, color_by=color_by,
-                         color_range=color_range or particle_range, force_range=force_range, forces=forces)
+                         color_range=color_range or particle_range, force_range=force_range, forces=forces,
+                         height=height)
     for frame in iter_snapshot_frames(results):
         writer.write(frame)
     animations = {}
