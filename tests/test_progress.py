@@ -269,19 +269,32 @@ def test_serve_stays_up_after_the_run_and_a_late_viewer_gets_the_whole_run(tmp_p
     def late_viewer():  # starts only once the run is over (its lock released), then saves what it is sent
         while not (out / "results.h5").is_file() or (out / "run.lock").exists():
             time.sleep(0.2)
+        with h5py.File(out / "results.h5", "r", locking=False) as f:
+            wanted = set(f["series/step"][()].tolist())
         rerun = str(Path(sys.executable).with_name("rerun"))
         client = subprocess.Popen([rerun, "download", f"rerun+http://127.0.0.1:{port}/proxy", "-o",
                                    str(tmp_path / "late")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(4.0)
+
+        def received() -> set:
+            steps = set()
+            for path in (tmp_path / "late").glob("*.rrd"):
+                try:
+                    for chunk in RrdReader(path).stream():
+                        # gamma is finite at every record (0 before shear; tau/sigma_v is not while sigma_v is 0)
+                        if chunk.entity_path == "/plots/strain_pct/shear_strain" and not chunk.is_static:
+                            steps.update(chunk.to_record_batch().column("step").to_pylist())
+                except Exception:  # noqa: BLE001 - still being written
+                    pass
+            return steps
+
+        # Until the whole run has arrived, within the 8 s the server lingers (a loaded machine is slow to start
+        # the client: a fixed 4 s wait saw nothing there).
+        deadline = time.monotonic() + 7.5
+        while time.monotonic() < deadline and not wanted <= received():
+            time.sleep(0.5)
         client.kill()
         client.wait()
-        steps = set()
-        for path in (tmp_path / "late").glob("*.rrd"):
-            for chunk in RrdReader(path).stream():
-                # gamma is finite at every record (0 before shear; tau/sigma_v is not while sigma_v is 0)
-                if chunk.entity_path == "/plots/strain_pct/shear_strain" and not chunk.is_static:
-                    steps.update(chunk.to_record_batch().column("step").to_pylist())
-        got["steps"] = steps
+        got["steps"] = received()
 
     viewer = threading.Thread(target=late_viewer, daemon=True)
     viewer.start()

@@ -79,8 +79,9 @@ def test_save_mode_writes_entities_readable_by_rerun(tmp_path):
     assert len(rings) == 2 * frames[0].ring_position.shape[0] and len(rings[0]) == 65
     assert rows_at_step(data, "/plots/ratio/stress_ratio", "Scalars:scalars", 200) == [[pytest.approx(2.1)]]
     assert static_value(data, "/plots/ratio/stress_ratio", "SeriesLines:names") == ["tau / sigma_v"]
-    (times,) = {tuple(c.to_record_batch().column("sim_time").to_pylist()) for c in data
-                if c.entity_path == "/plots/ratio/stress_ratio" and not c.is_static}
+    # The SDK batches rows into chunks by size and by time, so a slow machine may split a series over several.
+    times = sorted(t for c in data if c.entity_path == "/plots/ratio/stress_ratio" and not c.is_static
+                   for t in c.to_record_batch().column("sim_time").to_pylist())
     assert [t.total_seconds() for t in times] == pytest.approx([0.0, 1e-4, 2e-4])
 
     other = chunks(second.path)
