@@ -8,7 +8,10 @@ PNG written by imageio. One frame is three passes over Taichi ndarrays:
 2. segments (contact forces, ring and cap outlines) are splatted as
    screen-space capsules whose pixel half-width is given per segment;
 3. a deferred pass shades each pixel's nearest primitive (Lambert + ambient +
-   Blinn-Phong specular) on a white background.
+   Blinn-Phong specular) on a white background, then blends over it the
+   nearest translucent cap solid (`CapSolid`, a short vertical cylinder,
+   optionally with the cut-away quadrant removed, intersected analytically
+   per pixel) where that lies in front of the primitive.
 
 Passes 1 and 2 share one packed int64 z-buffer, `(depth_q << 24) | primitive_id`,
 updated with `ti.atomic_min`, so occlusion between spheres and lines is exact and
