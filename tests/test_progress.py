@@ -178,7 +178,8 @@ def test_the_strain_shown_is_the_strain_stored_on_a_circle_path_and_viz_flags_ar
         dead = f"rerun+http://127.0.0.1:{probe.getsockname()[1]}/proxy"
     # The command as a user runs it (stderr not a terminal: plain lines; warnings as printed).
     done = subprocess.run([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out), "--frame-every",
-                           "100000", "--log-every", "7", "--rerun", "connect", dead],
+                           "1500", "--log-every", "7", "--rerun", "connect", dead,
+                           "--set", "viz.resolution=[200, 120]", "--set", 'viz.frame_views=["forces", "slice"]'],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     err = done.stderr
@@ -198,8 +199,18 @@ def test_the_strain_shown_is_the_strain_stored_on_a_circle_path_and_viz_flags_ar
     # Half a circle of amplitude 1 %: the stored magnitude ends near 2 %, where the projection is ~0.
     assert max(shown.values()) > 1.5
     assert "summary:" in err and "peak tau/sigma_v" in err
-    assert stored.viz.frame_every == 100000 and stored.viz.log_every == 7
+    assert stored.viz.frame_every == 1500 and stored.viz.log_every == 7
     assert stored.viz.rerun == "connect" and stored.viz.rerun_url == dead
+    # Live force frames keep one colour and width scale for the whole run (generation at 5 kPa to shear
+    # at 50 kPa): the colour bar and its labels are the same in every frame.
+    import imageio.v3 as iio
+
+    for view in ("forces", "slice"):
+        frames = sorted((out / "frames").glob(f"{view}_*.png"))
+        assert len(frames) >= 4, frames
+        bars = [iio.imread(path)[25:100, 160:] for path in frames]  # right fifth, below the titles
+        for bar in bars[1:]:
+            np.testing.assert_array_equal(bar, bars[0])
 
 
 def test_viz_flags_are_checked_as_config_keys_and_name_the_flag(tmp_path, capsys):
@@ -209,13 +220,16 @@ def test_viz_flags_are_checked_as_config_keys_and_name_the_flag(tmp_path, capsys
                          (["--log-every", "-5"], "--log-every (viz.log_every): must be > 0"),
                          (["--serve-linger", "-1"], "--serve-linger (viz.serve_linger): must be >= 0"),
                          (["--frame-every", "-3"], "--frame-every (viz.frame_every): must be >= 0"),
-                         (["--color-range", "3,1"], "--color-range: must be LO,HI with 0 <= LO < HI")):
+                         (["--color-range", "3,1"], "--color-range: must be LO,HI with 0 <= LO < HI"),
+                         (["--force-range", "0,-2"], "--force-range: must be LO,HI with 0 <= LO < HI")):
         assert cli.main(["run", "--out", str(tmp_path / "o"), *flags]) == 2
         assert words in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
     # `tdem config` shows a --set viz key as a run would store it.
     assert cli.main(["config", "--set", "viz.frame_every=250"]) == 0
     assert "frame_every = 250" in capsys.readouterr().out
+    assert cli.main(["config", "--set", "viz.force_range=[2.0, 1.0]"]) == 2
+    assert "viz.force_range: must be [0, 0] (automatic) or [lo, hi] with 0 <= lo < hi" in capsys.readouterr().err
 
 
 def test_version_and_one_line_warnings(capsys):
@@ -255,19 +269,32 @@ def test_serve_stays_up_after_the_run_and_a_late_viewer_gets_the_whole_run(tmp_p
     def late_viewer():  # starts only once the run is over (its lock released), then saves what it is sent
         while not (out / "results.h5").is_file() or (out / "run.lock").exists():
             time.sleep(0.2)
+        with h5py.File(out / "results.h5", "r", locking=False) as f:
+            wanted = set(f["series/step"][()].tolist())
         rerun = str(Path(sys.executable).with_name("rerun"))
         client = subprocess.Popen([rerun, "download", f"rerun+http://127.0.0.1:{port}/proxy", "-o",
                                    str(tmp_path / "late")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(4.0)
+
+        def received() -> set:
+            steps = set()
+            for path in (tmp_path / "late").glob("*.rrd"):
+                try:
+                    for chunk in RrdReader(path).stream():
+                        # gamma is finite at every record (0 before shear; tau/sigma_v is not while sigma_v is 0)
+                        if chunk.entity_path == "/plots/strain_pct/shear_strain" and not chunk.is_static:
+                            steps.update(chunk.to_record_batch().column("step").to_pylist())
+                except Exception:  # noqa: BLE001 - still being written
+                    pass
+            return steps
+
+        # Until the whole run has arrived, within the 8 s the server lingers (a loaded machine is slow to start
+        # the client: a fixed 4 s wait saw nothing there).
+        deadline = time.monotonic() + 7.5
+        while time.monotonic() < deadline and not wanted <= received():
+            time.sleep(0.5)
         client.kill()
         client.wait()
-        steps = set()
-        for path in (tmp_path / "late").glob("*.rrd"):
-            for chunk in RrdReader(path).stream():
-                # gamma is finite at every record (0 before shear; tau/sigma_v is not while sigma_v is 0)
-                if chunk.entity_path == "/plots/strain_pct/shear_strain" and not chunk.is_static:
-                    steps.update(chunk.to_record_batch().column("step").to_pylist())
-        got["steps"] = steps
+        got["steps"] = received()
 
     viewer = threading.Thread(target=late_viewer, daemon=True)
     viewer.start()
