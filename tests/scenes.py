@@ -100,6 +100,58 @@ def ball_floor_toml(radius, height, velocity=(0.0, 0.0, 0.0), angular_velocity=(
                       ball_facet=ball_facet, gravity=gravity, dt=dt, **kw)
 
 
+# --- specimen runs (generate -> settle -> consolidate -> shear) -------------
+
+def generate_stage(*, increments=4, cycles=300, overlap_tolerance=0.03, record_every=500, **more) -> dict:
+    return dict(kind="generate", increments=increments, cycles=cycles, overlap_tolerance=overlap_tolerance,
+                record_every=record_every, **more)
+
+
+def settle_stage(*, ratio=0.05, record_every=500, **more) -> dict:
+    return dict(kind="settle", ratio=ratio, record_every=record_every, **more)
+
+
+def consolidate_stage(*, stress, hold_steps, ratio=0.05, record_every=500, **more) -> dict:
+    return dict(kind="consolidate", stress=stress, hold_steps=hold_steps, ratio=ratio, record_every=record_every,
+                **more)
+
+
+def shear_stage(*, strain_rate, record_every=500, **more) -> dict:
+    return dict(kind="shear", strain_rate=strain_rate, record_every=record_every, **more)
+
+
+def specimen_toml(*stages: dict, diameter: float, mould_height: float, porosity: float = 0.40,
+                  particle_count: int = 0, seed: int = 3, dt: float = 1.0e-6, servo: dict | None = None,
+                  sections: dict | None = None) -> str:
+    """A specimen run as TOML text: [simulation] (dt, seed), [specimen] (mould, porosity and, when not 0,
+    particle_count), [servo] (max_velocity 0.2 m/s, every 2 steps, unless ``servo`` says otherwise),
+    any further ``sections`` ({"output": {...}, ...}) and the ``stages`` in their order."""
+    spec = dict(diameter=diameter, mould_height=mould_height)
+    if particle_count:
+        spec["particle_count"] = particle_count
+    spec["porosity"] = porosity
+    text = _table("simulation", dict(dt=dt, seed=seed)) + _table("specimen", spec)
+    text += _table("servo", dict(dict(max_velocity=0.2, every=2), **(servo or {})))
+    for header, values in (sections or {}).items():
+        text += _table(header, values)
+    for stage in stages:
+        text += _table("[stages]", stage)
+    return text
+
+
+# The tiny specimen of the CLI-level tests: 300 balls in a 20 mm x 10 mm mould, generated in three
+# short increments and settled loosely (generation to settled in a few thousand steps).
+TINY_GENERATE = generate_stage(increments=3, cycles=200, overlap_tolerance=0.05, record_every=200)
+TINY_SETTLE = settle_stage(ratio=0.1, record_every=200)
+TINY_CONSOLIDATE = consolidate_stage(stress=50.0e3, hold_steps=300, tolerance=0.05, ratio=0.1, record_every=200)
+
+
+def tiny_specimen_toml(*later_stages: dict, sections: dict | None = None) -> str:
+    """The tiny specimen generated and settled, then ``later_stages`` (consolidate, shear, ...)."""
+    return specimen_toml(TINY_GENERATE, TINY_SETTLE, *later_stages, diameter=0.020, mould_height=0.010,
+                         particle_count=300, sections=sections)
+
+
 # --- closed forms (README Formulas 1-2) -----------------------------
 
 def sphere_mass(radius, density=DENSITY):

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+import scenes
 from tdem import config, grips, laws, observe, specimen, stages
 from tdem.model import BALL_FACET
 from tdem.specimen import CAP_BOTTOM, CAP_TOP
@@ -58,43 +59,19 @@ def test_cap_config_checks():
     assert config.load_text(base).caps.kind == "flat"
 
 
-GRIPPED = """
-[simulation]
-dt = 1.0e-6
-seed = 5
-[specimen]
-diameter = 0.022
-mould_height = 0.010
-porosity = 0.40
-[contact.ball_facet]   # distinct from ball_pebble, no dashpots: F_n = kn x overlap exactly, |F_s| <= fric F_n
-emod = 3.0e7
-dp_nratio = 0.0
-dp_sratio = 0.0
-[servo]
-max_velocity = 0.2
-every = 6
-[[stages]]
-kind = "generate"
-increments = 4
-cycles = 300
-overlap_tolerance = 0.03
-record_every = 500
-[[stages]]
-kind = "settle"
-ratio = 0.05
-record_every = 500
-[[stages]]
-kind = "consolidate"
-stress = 100.0e3
-hold_steps = 600
-ratio = 0.05
-record_every = 500
-[[stages]]
-kind = "shear"
-strain_rate = 2.0
-target_strain = 0.01
-record_every = 500
-"""
+# The caps' family distinct from ball_pebble, without dashpots: F_n = kn x overlap exactly, |F_s| <= fric F_n.
+GRIPPED_SECTIONS = {"contact.ball_facet": dict(emod=3.0e7, dp_nratio=0.0, dp_sratio=0.0)}
+GRIPPED_GENERATE = scenes.generate_stage()
+
+
+def gripped_toml(*stages):
+    return scenes.specimen_toml(*stages, diameter=0.022, mould_height=0.010, seed=5, servo=dict(every=6),
+                                sections=GRIPPED_SECTIONS)
+
+
+GRIPPED = gripped_toml(GRIPPED_GENERATE, scenes.settle_stage(),
+                       scenes.consolidate_stage(stress=100.0e3, hold_steps=600),
+                       scenes.shear_stage(strain_rate=2.0, target_strain=0.01))
 
 
 class GripLog:
@@ -197,7 +174,7 @@ def test_a_glued_run_stopped_while_generating_resumes_bit_for_bit():
 
     from tdem import runner
 
-    text = GRIPPED[: GRIPPED.index('[[stages]]\nkind = "settle"')]
+    text = gripped_toml(GRIPPED_GENERATE)
     cfg = config.load_text(text, ("caps.kind=glued",))
 
     def build():

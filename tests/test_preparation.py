@@ -11,28 +11,11 @@ import math
 import numpy as np
 import pytest
 
+import scenes
 from tdem import config, laws, runner, specimen, stages
 from tdem.model import BALL_BALL, BALL_FACET, BALL_PEBBLE
 
-GENERATE = """
-[simulation]
-dt = 1.0e-6
-seed = 3
-[specimen]
-diameter = 0.018
-mould_height = 0.008
-porosity = 0.40
-[servo]
-max_velocity = 0.2
-every = 2
-[[stages]]
-kind = "generate"
-increments = 4
-cycles = 300
-overlap_tolerance = 0.03
-equilibrium_ratio = 0.02
-record_every = 500
-"""
+GENERATE = scenes.specimen_toml(scenes.generate_stage(equilibrium_ratio=0.02), diameter=0.018, mould_height=0.008)
 
 
 def generate(*sets, monitor=None, text=GENERATE):

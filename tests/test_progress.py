@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import pytest
 
+import scenes
 from tdem.sinks import ProgressSink, eta_seconds, format_duration
 
 
@@ -119,43 +120,13 @@ def test_on_a_terminal_the_bar_is_redrawn_in_place():
 
 # ---------------------------------------------------------------------------- a real run (slow)
 
-TINY_CIRCLE = """
-[simulation]
-dt = 1.0e-6
-seed = 3
-[specimen]
-diameter = 0.020
-mould_height = 0.010
-particle_count = 300
-porosity = 0.40
-[servo]
-max_velocity = 0.2
-every = 2
-[[stages]]
-kind = "generate"
-increments = 3
-cycles = 200
-overlap_tolerance = 0.05
-record_every = 200
-[[stages]]
-kind = "settle"
-ratio = 0.1
-record_every = 200
-[[stages]]
-kind = "consolidate"
-stress = 50.0e3
-hold_steps = 300
-tolerance = 0.05
-ratio = 0.1
-record_every = 200
-[[stages]]
-kind = "shear"
-path = "circle"
-amplitude = 0.01
-cycles = 0.5
-strain_rate = 10.0
-record_every = 200
-"""
+def tiny_circle_toml(cycles=0.5):
+    return scenes.tiny_specimen_toml(scenes.TINY_CONSOLIDATE,
+                                     scenes.shear_stage(path="circle", amplitude=0.01, cycles=cycles, strain_rate=10.0,
+                                                        record_every=200))
+
+
+TINY_CIRCLE = tiny_circle_toml()
 
 
 @pytest.mark.slow
@@ -248,7 +219,7 @@ def test_serve_stays_up_after_the_run_and_a_late_viewer_gets_the_whole_run(tmp_p
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     cfg = tmp_path / "circle.toml"
-    cfg.write_text(TINY_CIRCLE.replace("cycles = 0.5", "cycles = 0.1"))
+    cfg.write_text(tiny_circle_toml(cycles=0.1))
     out = tmp_path / "run"
     got: dict = {}
 

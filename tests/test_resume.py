@@ -19,47 +19,18 @@ from pathlib import Path
 import h5py
 import pytest
 
+import scenes
 from tdem import cli, rundir, runner
 
 pytestmark = pytest.mark.slow
 
-TINY = """
-[simulation]
-dt = 1.0e-6
-seed = 3
-[specimen]
-diameter = 0.020
-mould_height = 0.010
-particle_count = 300
-porosity = 0.40
-[servo]
-max_velocity = 0.2
-every = 2
-[output]
-checkpoint_every = 1000
-[[stages]]
-kind = "generate"
-increments = 3
-cycles = 200
-overlap_tolerance = 0.05
-record_every = 200
-[[stages]]
-kind = "settle"
-ratio = 0.1
-record_every = 200
-[[stages]]
-kind = "consolidate"
-stress = 50.0e3
-hold_steps = 300
-tolerance = 0.05
-ratio = 0.1
-record_every = 200
-[[stages]]
-kind = "shear"
-strain_rate = 5.0
-target_strain = 0.03
-record_every = 200
-"""
+def tiny_toml(strain_rate=5.0):
+    return scenes.tiny_specimen_toml(scenes.TINY_CONSOLIDATE,
+                                     scenes.shear_stage(strain_rate=strain_rate, target_strain=0.03, record_every=200),
+                                     sections={"output": {"checkpoint_every": 1000}})
+
+
+TINY = tiny_toml()
 
 
 @pytest.fixture(scope="module")
@@ -156,8 +127,7 @@ def test_from_refuses_a_config_that_does_not_agree_with_the_specimen(reference, 
         assert key in capsys.readouterr().err
     assert not (tmp_path / "n").exists()
     # A different shear (rate, path) is what --from is for.
-    assert not runner.config_disagreements(*(runner.load_text(TINY.replace(a, b)) for a, b in
-                                             (("", ""), ("strain_rate = 5.0", "strain_rate = 2.0"))), 2)
+    assert not runner.config_disagreements(runner.load_text(TINY), runner.load_text(tiny_toml(strain_rate=2.0)), 2)
 
 
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130), (signal.SIGHUP, 129)])

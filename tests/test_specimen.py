@@ -9,42 +9,14 @@ import math
 import numpy as np
 import pytest
 
+import scenes
 from tdem import config, grading, layers, observe, specimen, stages
 from tdem.specimen import CAP_BOTTOM, CAP_TOP
 
-SMALL = """
-[simulation]
-dt = 1.0e-6
-seed = 3
-[specimen]
-diameter = 0.030
-mould_height = 0.010
-porosity = 0.40
-[servo]
-max_velocity = 0.2
-every = 2
-[[stages]]
-kind = "generate"
-increments = 4
-cycles = 300
-overlap_tolerance = 0.03
-record_every = 500
-[[stages]]
-kind = "settle"
-ratio = 0.05
-record_every = 500
-[[stages]]
-kind = "consolidate"
-stress = 200.0e3
-hold_steps = 1000
-ratio = 0.05
-record_every = 500
-[[stages]]
-kind = "shear"
-strain_rate = 2.0
-target_strain = 0.02
-record_every = 500
-"""
+SMALL_STAGES = (scenes.generate_stage(), scenes.settle_stage(),
+                scenes.consolidate_stage(stress=200.0e3, hold_steps=1000),
+                scenes.shear_stage(strain_rate=2.0, target_strain=0.02))
+SMALL = scenes.specimen_toml(*SMALL_STAGES, diameter=0.030, mould_height=0.010)
 
 
 class Log:
@@ -266,8 +238,8 @@ def test_quick_case_runs_and_series_follow_the_contract(tmp_path):
 
 def test_smooth_rings_confine_and_consolidate():
     """ring.kind = "smooth": exact cylinder-band faces hold the specimen through consolidation."""
-    text = SMALL.replace('[servo]', '[ring]\nkind = "smooth"\n[servo]')
-    text = text[: text.index('[[stages]]\nkind = "shear"')]
+    text = scenes.specimen_toml(*SMALL_STAGES[:3], diameter=0.030, mould_height=0.010,
+                                sections={"ring": {"kind": "smooth"}})
     cfg = config.load_text(text)
     sim, spec = specimen.build_specimen(cfg)
     assert sim.model.particle_count == sim.model.ball_count  # no pebbles
@@ -342,8 +314,10 @@ def test_circle_path_moves_the_bottom_cap_along_the_circle(small_run):
 
 def test_specimen_runs_are_bitwise_repeatable():
     """Same config and seed: identical state arrays and series, generation to shear."""
-    text = (SMALL.replace("diameter = 0.030", "diameter = 0.014").replace("mould_height = 0.010", "mould_height = 0.005")
-            .replace("target_strain = 0.02", "target_strain = 0.004").replace("hold_steps = 1000", "hold_steps = 200"))
+    text = scenes.specimen_toml(scenes.generate_stage(), scenes.settle_stage(),
+                                scenes.consolidate_stage(stress=200.0e3, hold_steps=200),
+                                scenes.shear_stage(strain_rate=2.0, target_strain=0.004),
+                                diameter=0.014, mould_height=0.005)
     cfg = config.load_text(text)
     results = []
     for _ in range(2):

@@ -81,35 +81,8 @@ def test_two_ball_impact_restitution_on_vulkan(vulkan, tmp_path):
     assert (v[1, 0] - v[0, 0]) / speed == pytest.approx(scenes.restitution(beta), rel=2.0 / 200)
 
 
-TINY = """
-[simulation]
-dt = 1.0e-6
-seed = 3
-[specimen]
-diameter = 0.020
-mould_height = 0.010
-particle_count = 300
-porosity = 0.40
-[servo]
-max_velocity = 0.2
-every = 2
-[[stages]]
-kind = "generate"
-increments = 3
-cycles = 200
-overlap_tolerance = 0.05
-record_every = 200
-[[stages]]
-kind = "settle"
-ratio = 0.1
-record_every = 200
-[[stages]]
-kind = "shear"
-strain_rate = 20.0
-target_strain = 0.004
-stress = 20.0e3
-record_every = 100
-"""
+TINY = scenes.tiny_specimen_toml(scenes.shear_stage(strain_rate=20.0, target_strain=0.004, stress=20.0e3,
+                                                   record_every=100))
 
 # Continue a specimen from exported arrays on one arch and export again.
 WORKER = textwrap.dedent("""
