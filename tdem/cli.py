@@ -1,5 +1,5 @@
 """Command line: ``tdem run [CONFIG] --out DIR [--set key=value ...]``, ``tdem config``, ``tdem render RUN_DIR``,
-``tdem report RUN_DIR``, ``tdem summarize RUN_DIR``, ``tdem export RUN_DIR``.
+``tdem report RUN_DIR``, ``tdem summarize RUN_DIR``, ``tdem export RUN_DIR``, ``tdem sweep``, ``tdem calibrate``.
 
 Exit codes (scripts can trust them):
   0    done
@@ -10,6 +10,10 @@ Exit codes (scripts can trust them):
   3    an internal error: one line on screen, the traceback in RUN_DIR/error.log
   130  SIGINT, 143 SIGTERM, 129 SIGHUP: stopped cleanly (record, snapshot,
        checkpoint); the message gives the command that resumes the run
+
+tdem sweep / tdem calibrate: 0 every trial done (calibrate: at least one
+complete), 1 a trial failed (sweep) or none completed (calibrate), 2 bad input
+(before anything is written), 130/143/129 stopped (the same command continues).
 """
 
 from __future__ import annotations
@@ -118,7 +122,57 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--fps", type=float, default=5.0)
     render.add_argument("--resolution", default="1280x720", help="WIDTHxHEIGHT")
     _add_report_parsers(sub)
+    _add_study_parsers(sub)
     return parser
+
+
+class _LogAction(argparse.Action):
+    """``--log`` after a ``--vary KEY=LO:HI``: that range is sampled on a log scale."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        vary = getattr(namespace, "vary", None) or []
+        if not vary:
+            raise BadInput("--log goes after the --vary KEY=LO:HI it applies to")
+        namespace.log_flags = list(getattr(namespace, "log_flags", None) or []) + [len(vary) - 1]
+
+
+def _add_study_parsers(sub) -> None:
+    """``tdem sweep`` and ``tdem calibrate``: trials as ``tdem run`` subprocesses on Dask workers (tdem.sweep)."""
+    def common(p, vary_help: str) -> None:
+        p.add_argument("config", nargs="?", help="TOML config file (default: the embedded quick case)")
+        p.add_argument("--vary", action="append", default=[], metavar="KEY=VALUES", help=vary_help)
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a config value in every trial, as for tdem run")
+        p.add_argument("--out", required=True, help="the study's folder (a run folder per trial inside it)")
+        where = p.add_mutually_exclusive_group()
+        where.add_argument("--workers", type=int, metavar="N",
+                           help="trials at a time on a local Dask cluster (default: one per two cores)")
+        where.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                           help="send the trials to this running Dask scheduler instead")
+        p.add_argument("--threads-per-trial", type=int, metavar="N",
+                       help="CPU threads each trial's run may use (TI_CPU_MAX_NUM_THREADS; default 2)")
+        p.add_argument("--force", action="store_true", help="pass --force to every trial's tdem run")
+
+    sweep = sub.add_parser("sweep", help="run a grid of --set overrides, a run folder per trial, DIR/sweep.csv")
+    common(sweep, "a key and its values, e.g. --vary stages.0.fric_prep=0,0.2,0.4 (repeat: the grid of all)")
+    sweep.add_argument("--zip", action="store_true", help="pair the i-th values of every --vary instead of the grid")
+    sweep.add_argument("--retry-failed", action="store_true", help="run failed trials again (default: keep them)")
+    cal = sub.add_parser("calibrate", help="fit config values to a lab curve (Optuna TPE), DIR/trials.csv, "
+                                           "DIR/best.toml")
+    common(cal, "a key and its range, e.g. --vary contact.ball_ball.fric=0.3:0.8 (repeat for several)")
+    cal.add_argument("--log", action=_LogAction, nargs=0, dest="log_flags", default=[],
+                     help="sample the --vary just before it on a log scale")
+    cal.add_argument("--lab", required=True, metavar="LAB.csv",
+                     help="the lab curve: columns shear_strain, stress_ratio, volumetric_strain (fractions)")
+    cal.add_argument("--trials", type=int, required=True, metavar="N", help="trials in the study (in all)")
+    cal.add_argument("--weight", action="append", default=[], metavar="CURVE=W",
+                     help="weight of stress_ratio or volumetric_strain in the objective (default 1 each)")
+    cal.add_argument("--seed", type=int, default=0, help="seed of the TPE sampler (default 0)")
+    cal.add_argument("--startup-trials", type=int, metavar="N",
+                     help="random trials before TPE models the results (default trials / 3, 1 to 10)")
+    cal.add_argument("--batch", type=int, metavar="N",
+                     help="trials asked at a time, each batch finished before the next (default: the workers)")
+    cal.add_argument("--best", type=int, default=3, metavar="N", help="trials in the compare figure (default 3)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,6 +194,14 @@ def main(argv: list[str] | None = None) -> int:
             return _show_config(args)
         if args.command in ("report", "summarize", "export"):
             return _report(args)
+        if args.command == "sweep":
+            from .sweep import sweep_main
+
+            return sweep_main(args, default_config_text())
+        if args.command == "calibrate":
+            from .calibrate import calibrate_main
+
+            return calibrate_main(args, default_config_text())
         context["dir"] = args.run_dir
         return _render(args)
     except Interrupted as stop:
@@ -205,6 +267,8 @@ def _add_report_parsers(sub) -> None:
     report.add_argument("run_dir", nargs="+", help="directories holding results.h5 (a run in progress too)")
     report.add_argument("--at", default="5,15,20,40", help="shear strains [%%] for the table, roses and profiles")
     report.add_argument("--compare", metavar="OUT", help="overlay the runs' curves in directory OUT")
+    report.add_argument("--lab", metavar="LAB.csv", help="with --compare: draw this lab curve under the runs' "
+                                                         "(the CSV tdem calibrate --lab reads)")
     summarize = sub.add_parser("summarize", help="print a run's headline numbers (those of summary.json)")
     summarize.add_argument("run_dir", help="a directory holding results.h5")
     summarize.add_argument("--at", default="5,15,20,40", help="shear strains [%%]")
@@ -214,16 +278,29 @@ def _add_report_parsers(sub) -> None:
     export.add_argument("--xdmf", action="store_true", help="results.xdmf pointing into results.h5 (no copy)")
     export.add_argument("--vtk", action="store_true", help="vtk/*.vtp per snapshot and snapshots.pvd")
     export.add_argument("--csv", action="store_true", help="series.csv, a header naming each column and unit")
+    export.add_argument("--curve", action="store_true", help="shear_curve.csv: the shear stage's shear_strain, "
+                                                             "stress_ratio, volumetric_strain (a --lab file; only "
+                                                             "when asked)")
 
 
 def _report(args: argparse.Namespace) -> int:
     """report / summarize / export; bad input (exit 2) is one line naming the problem."""
+    from .calibrate import LabError
     from .report import ReportError
 
     try:
         if args.command == "export":
             from .export import export
 
+            if args.curve:
+                from .calibrate import write_lab_curve
+
+                try:
+                    print(f"tdem: wrote {write_lab_curve(args.run_dir)}")
+                except ValueError as err:
+                    raise ReportError(f"{args.run_dir}: {err}") from None
+                if not (args.xdmf or args.vtk or args.csv):
+                    return EXIT_OK
             for path in export(args.run_dir, xdmf=args.xdmf, vtk=args.vtk, csv=args.csv):
                 print(f"tdem: wrote {path}")
             return EXIT_OK
@@ -233,14 +310,21 @@ def _report(args: argparse.Namespace) -> int:
         if args.command == "summarize":
             sys.stdout.write(report.summary_text(report.summarize(report.read_run(args.run_dir), at)))
             return EXIT_OK
+        if args.lab and not args.compare:
+            raise ReportError("--lab goes with --compare OUT")
         if args.compare:
-            written, notes = report.compare(args.run_dir, args.compare, at=at)
+            reference = None
+            if args.lab:
+                from .calibrate import read_lab
+
+                reference = ("lab", read_lab(args.lab))
+            written, notes = report.compare(args.run_dir, args.compare, at=at, reference=reference)
         elif len(args.run_dir) > 1:
             print("tdem: report: several runs need --compare OUT", file=sys.stderr)
             return EXIT_BAD_CONFIG
         else:
             written, notes = report.report(args.run_dir[0], at=at)
-    except ReportError as err:
+    except (ReportError, LabError) as err:
         print(f"tdem: {args.command}: {err}", file=sys.stderr)
         return EXIT_BAD_CONFIG
     for path in written:

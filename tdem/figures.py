@@ -361,8 +361,12 @@ def _slice(run: RunData, states, out: Path) -> Path:
 # ----------------------------------------------------------------------------- --compare
 
 
-def draw_compare(runs: list[RunData], labels: list[str], out: Path) -> tuple[list[Path], list[str]]:
-    """stress_strain.png, principal.png and rotation.png with one curve per run."""
+def draw_compare(runs: list[RunData], labels: list[str], out: Path, reference=None) -> tuple[list[Path], list[str]]:
+    """stress_strain.png, principal.png and rotation.png with one curve per run.
+
+    reference: (label, {"shear_strain", "stress_ratio", "volumetric_strain": arrays}) drawn as
+    black points under the runs' stress-strain curves (a lab curve); columns it lacks are left out.
+    """
     notes = []
     curves = []
     for run, label in zip(runs, labels):
@@ -374,6 +378,14 @@ def draw_compare(runs: list[RunData], labels: list[str], out: Path) -> tuple[lis
     written = []
     fig = _figure("stress_strain")
     top, bottom = fig.subplots(2, 1, sharex=True)
+    if reference is not None:
+        name, ref = reference
+        g = _pct(np.asarray(ref["shear_strain"]))
+        style = dict(color="k", marker="o", ms=2.5, ls="none", label=name, zorder=1)
+        if "stress_ratio" in ref:
+            top.plot(g, ref["stress_ratio"], **style)
+        if "volumetric_strain" in ref:
+            bottom.plot(g, _pct(np.asarray(ref["volumetric_strain"])), **style)
     for k, (curve, label) in enumerate(zip(curves, labels)):
         if curve is None:
             continue

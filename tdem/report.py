@@ -560,8 +560,12 @@ def _short(value) -> str:
     return str(value)
 
 
-def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT) -> tuple[list[Path], list[str]]:
-    """Overlaid curves of several runs in OUT (labelled by their config differences), compare.json/.md."""
+def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT, reference=None) -> tuple[list[Path], list[str]]:
+    """Overlaid curves of several runs in OUT (labelled by their config differences), compare.json/.md.
+
+    reference: (label, curves) of a lab curve drawn under the runs' stress-strain curves
+    (``tdem report --compare OUT --lab LAB.csv``; tdem.calibrate.read_lab reads one).
+    """
     from . import figures
 
     runs = [read_run(d) for d in run_dirs]
@@ -569,7 +573,7 @@ def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT) -> tuple[list[Path]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summaries = [summarize(r, at) for r in runs]
-    written, notes = figures.draw_compare(runs, labels, out)
+    written, notes = figures.draw_compare(runs, labels, out, reference=reference)
     table = [{"label": label, **s} for label, s in zip(labels, summaries)]
     (out / "compare.json").write_text(json.dumps(_json_safe(table), indent=2, allow_nan=False) + "\n")
     lines = ["# tdem report --compare", "", "| run | label | peak tau/sigma_v | at strain | contraction to dilation "
