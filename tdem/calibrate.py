@@ -43,6 +43,7 @@ import numpy as np
 
 from . import sweep
 from .config import ConfigError, effective_toml, load_text
+from .interrupts import Interrupted
 from .rundir import BadInput
 
 CURVES = ("stress_ratio", "volumetric_strain")
@@ -277,7 +278,8 @@ def _check_space(text: str, sets: list[str], ranges: list[Range], lab, lab_path:
         i, shear = shears[0]
         if shear.path != "monotonic":
             raise ConfigError([f"stages.{i}.path: calibrate fits a monotonic shear curve, got {shear.path!r}"])
-        if shear.target_strain < lab["shear_strain"][-1]:
+        g_lab = lab["shear_strain"]
+        if shear.target_strain < g_lab[-1] - REACH_TOLERANCE * (g_lab[-1] - g_lab[0]):
             raise ConfigError([f"stages.{i}.target_strain: {shear.target_strain:g} is short of the lab curve's "
                                f"largest shear strain {lab['shear_strain'][-1]:g} (--lab {lab_path})"])
     return base
@@ -344,7 +346,11 @@ def calibrate_main(args, default_text: str) -> int:
         if remaining <= 0 and not rerun:
             print(f"tdem: calibrate {out}: the study has its {len(finished)} trials; nothing to run", file=sys.stderr)
         else:
-            cluster = sweep.Cluster(workers, args.scheduler)
+            try:
+                cluster = sweep.Cluster(workers, args.scheduler)
+            except Interrupted as stop:
+                print(f"\ntdem: {stop} received while the cluster started; nothing ran", file=sys.stderr)
+                return stop.code
             batch = identity.get("batch") or (workers if workers is not None else cluster.worker_count)
             identity["batch"] = batch
             sweep.write_json(out / STUDY_FILE, {k: v for k, v in identity.items() if k != "file"})
@@ -356,8 +362,12 @@ def calibrate_main(args, default_text: str) -> int:
             common = {"config": config_path, "threads": threads, "force": bool(args.force),
                       "lab": {k: v.tolist() for k, v in lab.items()}, "weights": weights,
                       "evaluate": "tdem.calibrate:evaluate"}
-            code = _run_study(study, ranges, text, args.set, common, cluster, out, records, args.trials, batch,
-                              int(args.seed), startup)
+            try:
+                code = _run_study(study, ranges, text, args.set, common, cluster, out, records, args.trials, batch,
+                                  int(args.seed), startup)
+            except Interrupted as stop:  # between batches: no trial was running
+                print(f"\ntdem: {stop} received: calibrate stopped; continue with the same command", file=sys.stderr)
+                code = stop.code
             if code is not None:
                 _write_trials_csv(out, study, ranges, records)
                 return code

@@ -107,8 +107,6 @@ def parse_vary(text: str) -> tuple[str, list[str]]:
     values = split_values(rest)
     if any(not v for v in values):
         raise BadInput(f"--vary {text}: an empty value in the list")
-    if len(set(values)) < len(values):
-        raise BadInput(f"--vary {key}: a value is listed twice ({rest})")
     return key, values
 
 
@@ -138,7 +136,14 @@ def grid(varies: list[tuple[str, list[str]]], *, zipped: bool = False) -> list[T
             raise BadInput(f"--zip: every --vary needs the same number of values ({counts})")
         rows = list(zip(*(values for _, values in varies)))
     else:
+        for key, values in varies:
+            if len(set(values)) < len(values):
+                raise BadInput(f"--vary {key}: a value is listed twice ({','.join(values)})")
         rows = list(itertools.product(*(values for _, values in varies)))
+    if len(set(rows)) < len(rows):
+        first = next(i for i, row in enumerate(rows) if rows.index(row) != i)
+        raise BadInput(f"--zip: trials {rows.index(rows[first])} and {first} would have the same values "
+                       f"({', '.join(f'{k}={v}' for k, v in zip(keys, rows[first]))})")
     width = max(3, len(str(len(rows) - 1)))
     return [Trial(i, f"trial-{i:0{width}d}", tuple(zip(keys, row))) for i, row in enumerate(rows)]
 
@@ -601,8 +606,9 @@ def sweep_main(args, default_text: str) -> int:
         if not tasks:
             print(f"tdem: sweep {out}: all {len(trials)} trials finished earlier; nothing to run")
             return _sweep_code(records)
-        cluster = Cluster(workers, args.scheduler)
+        cluster, stop = None, None
         try:
+            cluster = Cluster(workers, args.scheduler)
             print(f"tdem: sweep {out}: {len(tasks)} of {len(trials)} trials to run"
                   + (f" ({skipped} finished earlier)" if skipped else "")
                   + f" on {cluster.where}, {threads} thread{'s' * (threads != 1)} each", file=sys.stderr)
@@ -613,13 +619,15 @@ def sweep_main(args, default_text: str) -> int:
                 # A trial stopped by a signal of its own (its worker's job ended): again, from its checkpoint.
                 tasks = [task for task in tasks if records.get(task["name"], {}).get("status") == INTERRUPTED
                          and records[task["name"]].get("attempts", 0) < MAX_ATTEMPTS]
+        except Interrupted as signal_:  # while the cluster started: no trial was running
+            stop = signal_
         finally:
-            cluster.close()
+            if cluster is not None:
+                cluster.close()
         write_csv(out / SWEEP_CSV, header, rows())
         if stop is not None:
             done = sum(r["status"] in FINISHED for r in records.values())
-            print(f"tdem: sweep stopped: {done} of {len(trials)} trials finished; continue with the same "
-                  f"command: {shlex.join(sys.argv) if sys.argv and sys.argv[0].endswith('tdem') else 'tdem sweep ...'}",
+            print(f"tdem: sweep stopped: {done} of {len(trials)} trials finished; continue with the same command",
                   file=sys.stderr)
             return stop.code
         print(f"tdem: wrote {out / SWEEP_CSV}")

@@ -9,6 +9,7 @@ tdem.laws so that the tests do not reuse the code they check.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -98,6 +99,61 @@ def ball_floor_toml(radius, height, velocity=(0.0, 0.0, 0.0), angular_velocity=(
     return scene_toml([ball((0.0, 0.0, height), radius, velocity, angular_velocity)],
                       [facet("floor", (0, 0, 0), (0, 0, 1))],
                       ball_facet=ball_facet, gravity=gravity, dt=dt, **kw)
+
+
+def tiny_specimen_toml(*, target_strain: float = 0.01, strain_rate: float = 10.0, seed: int = 3) -> str:
+    """The smallest specimen run that records /series through all four stages (about 200 balls).
+
+    A 16 mm x 8 mm mould at the default grading (the ball count derived from porosity
+    0.40), consolidation to 10 kPa with loose stop criteria, then a drained shear of
+    ``target_strain`` at ``strain_rate`` (not quasi-static: a test case, not a result).
+    About 5,000 steps at the defaults.
+    """
+    return f"""
+[simulation]
+dt = 1.0e-6
+seed = {seed}
+[specimen]
+diameter = 0.016
+mould_height = 0.008
+porosity = 0.40
+[servo]
+max_velocity = 0.2
+every = 2
+[[stages]]
+kind = "generate"
+increments = 3
+cycles = 200
+overlap_tolerance = 0.05
+record_every = 200
+[[stages]]
+kind = "settle"
+ratio = 0.1
+record_every = 200
+[[stages]]
+kind = "consolidate"
+stress = 10.0e3
+hold_steps = 100
+tolerance = 0.1
+ratio = 0.2
+record_every = 200
+[[stages]]
+kind = "shear"
+strain_rate = {strain_rate!r}
+target_strain = {target_strain!r}
+record_every = 100
+"""
+
+
+def series(out) -> dict[str, bytes]:
+    """A run folder's /series as {name: raw bytes}; every dataset has the same length (no torn row)."""
+    import h5py
+
+    with h5py.File(Path(out) / "results.h5", "r") as f:
+        s = f["series"]
+        rows = int(s.attrs["rows"])
+        assert {len(d) for d in s.values()} == {rows}, "a torn row"
+        return {name: d[()].tobytes() for name, d in s.items()}
 
 
 # --- closed forms (README Formulas 1-2) -----------------------------

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import h5py
 import pytest
+from scenes import series
 
 from tdem import cli, rundir, runner
 
@@ -70,14 +71,6 @@ def reference(tmp_path_factory):
     out = folder / "reference"
     assert cli.main(["run", str(cfg), "--out", str(out)]) == 0
     return cfg, out
-
-
-def series(out: Path) -> dict[str, bytes]:
-    with h5py.File(out / "results.h5", "r") as f:
-        s = f["series"]
-        rows = int(s.attrs["rows"])
-        assert {len(d) for d in s.values()} == {rows}, "a torn row"
-        return {name: d[()].tobytes() for name, d in s.items()}
 
 
 def final_snapshot(out: Path) -> dict[str, bytes]:
