@@ -9,6 +9,7 @@ tdem.laws so that the tests do not reuse the code they check.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -150,6 +151,32 @@ def tiny_specimen_toml(*later_stages: dict, sections: dict | None = None) -> str
     """The tiny specimen generated and settled, then ``later_stages`` (consolidate, shear, ...)."""
     return specimen_toml(TINY_GENERATE, TINY_SETTLE, *later_stages, diameter=0.020, mould_height=0.010,
                          particle_count=300, sections=sections)
+
+
+def sweep_specimen_toml(*, target_strain: float = 0.01, strain_rate: float = 10.0, seed: int = 3) -> str:
+    """The smallest specimen run that records /series through all four stages (about 200 balls; the
+    sweep and calibration tests run many of them).
+
+    A 16 mm x 8 mm mould at the default grading (the ball count derived from porosity
+    0.40), consolidation to 10 kPa with loose stop criteria, then a drained shear of
+    ``target_strain`` at ``strain_rate`` (not quasi-static: a test case, not a result).
+    About 5,000 steps at the defaults.
+    """
+    return specimen_toml(TINY_GENERATE, TINY_SETTLE,
+                         consolidate_stage(stress=10.0e3, hold_steps=100, tolerance=0.1, ratio=0.2, record_every=200),
+                         shear_stage(strain_rate=strain_rate, target_strain=target_strain, record_every=100),
+                         diameter=0.016, mould_height=0.008, seed=seed)
+
+
+def series(out) -> dict[str, bytes]:
+    """A run folder's /series as {name: raw bytes}; every dataset has the same length (no torn row)."""
+    import h5py
+
+    with h5py.File(Path(out) / "results.h5", "r") as f:
+        s = f["series"]
+        rows = int(s.attrs["rows"])
+        assert {len(d) for d in s.values()} == {rows}, "a torn row"
+        return {name: d[()].tobytes() for name, d in s.items()}
 
 
 # --- closed forms (README Formulas 1-2) -----------------------------
