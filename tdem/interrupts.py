@@ -80,6 +80,8 @@ class Interrupts:
         if self.pending is None:
             self.pending = signum
             if not self.running:
+                if _holding:
+                    return  # raised as Interrupted when the held() block ends
                 raise Interrupted(signum)
             _say(f"\ntdem: {NAMES.get(signum, signum)} received: finishing the current step, then saving "
                  "(send it again to stop at once)\n")
@@ -97,18 +99,26 @@ class Interrupts:
     @staticmethod
     @contextlib.contextmanager
     def held():
-        """Stop signals held back by the kernel while the block runs and delivered right after it:
-        for importing an extension module (Taichi's), whose initialisation a signal would turn into
-        an ImportError (Taichi's core also reacts to signals while it loads)."""
+        """Stop signals held back while the block runs and delivered right after it (as Interrupted
+        during start-up): for importing an extension module (Taichi's), whose initialisation a signal
+        would turn into an ImportError or another error (Taichi's core also reacts to signals while
+        it loads). The kernel holds them for this thread; a signal the kernel hands to another
+        thread (numpy's BLAS workers do not block it) still runs the Python handler in this one, so
+        the handler itself also only notes it while holding."""
+        global _holding
         try:
             previous = signal.pthread_sigmask(signal.SIG_BLOCK, set(SIGNALS))
         except (AttributeError, OSError, ValueError):  # no pthread_sigmask here
-            yield
-            return
+            previous = None
+        _holding += 1
         try:
             yield
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+            _holding -= 1
+            if previous is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, previous)  # a held signal is delivered now
+            if not _holding and _active is not None and _active.pending is not None and not _active.running:
+                raise Interrupted(_active.pending)
 
     @contextlib.contextmanager
     def critical(self):
@@ -123,6 +133,7 @@ class Interrupts:
 
 
 _active: Interrupts | None = None
+_holding = 0  # depth of Interrupts.held() blocks
 
 
 def critical():

@@ -421,3 +421,29 @@ def test_the_stall_window_trips_on_a_flat_measure_and_not_on_a_falling_one():
     cause = flat.stalled(run)
     assert cause is not None and "unbalanced_ratio 0.68" in cause and "last 1000 steps" in cause
     assert "below 0.05" in cause and "now unbalanced ratio 0.68" in cause
+
+
+def test_a_signal_during_a_held_block_is_raised_after_it_even_when_another_thread_takes_it():
+    """Interrupts.held() (around Taichi's import): the kernel holds the signal for this thread, but
+    hands a process signal to any thread that does not block it (numpy's BLAS workers, created
+    earlier); the Python handler then runs here mid-import. It must only note the signal until the
+    block ends (before the fix it raised inside the import, which became an internal error)."""
+    import signal
+
+    from tdem.interrupts import Interrupted, Interrupts
+
+    interrupts = Interrupts().install()
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)  # started before the hold: signals reach it
+    other.start()
+    reached_end = False
+    try:
+        with pytest.raises(Interrupted) as err:
+            with Interrupts.held():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.3)  # the handler has run in this thread by now, had it been going to
+                reached_end = True
+        assert reached_end and err.value.code == 130
+    finally:
+        stop.set()
+        interrupts.restore()
