@@ -386,7 +386,10 @@ def _viz_sinks(config, out: Path, spec, recorder, *, rrd_name: str) -> list:
             logger = RerunLogger(out, mode=viz.rerun, url=viz.rerun_url or None, port=viz.rerun_port,
                                  color_by=viz.color_by, forces=viz.forces, specimen_radius=spec.radius,
                                  specimen_height=spec.mould_height, filename=rrd_name,
-                                 serve_linger_s=viz.serve_linger, force_range=force_range)
+                                 serve_linger_s=viz.serve_linger, force_range=force_range,
+                                 # the frames' fixed particle range too (rerun's "stage" colouring has none)
+                                 color_range=frame_color_range(config, spec, viz.color_by)
+                                 if viz.color_by in ("displacement", "velocity") else None)
         except Exception as err:  # noqa: BLE001 - a viewer problem never stops the run
             print(f"tdem: warning: rerun logging could not start ({type(err).__name__}: {err}); "
                   "running without it", file=sys.stderr)

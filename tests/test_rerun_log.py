@@ -366,3 +366,21 @@ def test_force_colours_and_radii_follow_one_range_for_the_whole_recording(tmp_pa
         radii = [np.array(rows_at_step(data, "/world/forces", "LineStrips3D:radii", s)[0]) for s in (0, 1)]
         # Forces 3 x as large are drawn thicker (up to the cap at 3 x the base), not re-scaled to look the same.
         assert np.all(radii[1] >= radii[0] - 1e-9) and np.mean(radii[1]) > 1.5 * np.mean(radii[0])
+
+
+def test_a_runs_rerun_logger_gets_the_runs_fixed_particle_and_force_ranges(tmp_path):
+    from types import SimpleNamespace
+
+    from tdem import config, runner
+
+    cfg = config.load_text('[specimen]\n[viz]\nrerun = "save"\n[[stages]]\nkind = "generate"\n'
+                           '[[stages]]\nkind = "consolidate"\nstress = 100.0e3\n'
+                           '[[stages]]\nkind = "shear"\ntarget_strain = 0.1\n')
+    spec = SimpleNamespace(radius=0.035, mould_height=0.02, target_radius=np.full(10, 0.0015))
+    (sink,) = runner._viz_sinks(cfg, tmp_path, spec, None, rrd_name="t.rrd")
+    logger = sink.inner.target
+    try:
+        assert logger.color_range == pytest.approx((0.0, 0.1 * 0.02))  # bottom-cap travel, as in the frames
+        assert logger.force_range == pytest.approx((0.0, 4 * 100e3 * 0.003**2))  # 4 sigma d^2
+    finally:
+        logger.close()

@@ -128,7 +128,8 @@ class RerunLogger:
         url: viewer URL for "connect" (default `DEFAULT_URL`).
         port: gRPC port for "serve".
         color_by: particle colours from "displacement" or "velocity" magnitude
-            (viridis, per-frame range) or one colour per "stage".
+            (viridis over `color_range` [m or m/s], which a run sets to its frames'
+            fixed range; without one, each frame's own) or one colour per "stage".
         forces: "all" contacts, only those "above_mean" force, or "none".
         force_range: (lo, hi) [N] of the force network's colours and radii, the
             same for every frame (the run's `viz.force_range` or its default);
