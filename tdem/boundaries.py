@@ -31,10 +31,11 @@ import taichi as ti
 
 from . import laws
 from .laws import BALL_FACET, BALL_PEBBLE
-from .storage import F1, F2, I1, I2, I3, RADIUS, REF, RINGS_FREE, V1, V2, V3, View, X, scalars, vectors
+from .storage import F1, F2, I1, I2, RADIUS, REF, RINGS_FREE, V1, V2, V3, View, X, scalars, vectors
 from .storage import V as VEL
 from .neighbors import ACTIVE as SLOT_ACTIVE
 from .neighbors import FORCE as SLOT_FORCE
+from .neighbors import OWNER as SLOT_OWNER
 
 vec3 = ti.math.vec3
 BLOCK = 64  # balls per block of a deterministic partial sum
@@ -279,16 +280,14 @@ class PebbleRings(Rings):
 
     @staticmethod
     @ti.func
-    def advance(pv: V2, rv: V2, sv: V3, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
+    def advance(pv: V2, rv: V2, sv: V2, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
                 ring_count: ti.i32, per_ring: ti.i32, control: F1, alpha: ti.f64, dt: ti.f64):
-        width = sv.shape[1]
         for r in range(ring_count):
             force = vec3(0.0)
             for p in range(r * per_ring, (r + 1) * per_ring):
                 q = ball_count + p
                 for k in range(rev[q, 0]):
-                    flat = rev[q, 1 + k]
-                    force += sv[flat // width, flat % width, SLOT_FORCE]
+                    force += sv[rev[q, 1 + k], SLOT_FORCE]
             move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], alpha, dt)
         max_displacement_sq = 0.0
         for p in range(ring_count * per_ring):
@@ -406,10 +405,9 @@ class CapGrips:
 
     @staticmethod
     @ti.func
-    def advance(pv: V2, ps: F2, sv: V3, si: I3, rev: I2, fg: V2, facet_velocity: V1, grip_shift: V1,
+    def advance(pv: V2, ps: F2, sv: V2, si: I2, rev: I2, fg: V2, facet_velocity: V1, grip_shift: V1,
                 grip_offset: V1, grip_cap: I1, load: V2, motion: F1, grip_start: ti.i32, grip_count: ti.i32,
                 facet_count: ti.i32):
-        width = sv.shape[1]
         max_displacement_sq = 0.0
         max_speed_sq = 0.0
         for g in range(grip_count):
@@ -431,11 +429,10 @@ class CapGrips:
                     q = grip_start + g
                     rq = ps[RADIUS, q]
                     for k in range(rev[q, 0]):
-                        flat = rev[q, 1 + k]
-                        i = flat // width
-                        slot = flat % width
-                        force += sv[i, slot, SLOT_FORCE]
-                        if si[i, slot, SLOT_ACTIVE] == 1:
+                        slot = rev[q, 1 + k]
+                        i = si[slot, SLOT_OWNER]
+                        force += sv[slot, SLOT_FORCE]
+                        if si[slot, SLOT_ACTIVE] == 1:
                             ri = ps[RADIUS, i]
                             r_min = ti.min(ri, rq)
                             stiffness += r_min * r_min / (ri + rq)

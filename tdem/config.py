@@ -94,7 +94,8 @@ class NeighborConfig:
     """Verlet list settings."""
 
     skin: float = _f(0.0, min=0.0, doc="Verlet skin [m]; 0 picks 0.2 x the smallest ball radius")
-    slots: int = _f(0, min=0, doc="initial neighbour slots per ball; 0 derives it (it grows on overflow)")
+    slots: int = _f(0, min=0, doc="initial neighbour-list capacity per ball (the list holds this times the ball count "
+                                      "slots and grows on overflow); 0 = 6")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -12,7 +12,7 @@ here than storing them).
 import taichi as ti
 
 from . import laws
-from .storage import F2, I1, I3, MASS, RADIUS, V2, V3, W, X
+from .storage import F2, I1, I2, MASS, RADIUS, V2, W, X
 from .storage import V as VEL
 from .laws import BALL_BALL, BALL_FACET, BALL_PEBBLE
 from .neighbors import ACTIVE, FORCE, PARTNER, ROLL, SHEAR, TORQUE
@@ -21,17 +21,17 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I1, sv: V3, si: I3,
+def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, start: I1, count: I1, sv: V2, si: I2,
                     ball_count: ti.i32, grip_start: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
                     force: ti.template(), torque: ti.template()):
     """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i."""
-    for k in range(count[i]):
-        j = si[i, k, PARTNER]
+    for k in range(start[i], start[i] + count[i]):
+        j = si[k, PARTNER]
         xj = pv[X, j]
         branch = xj - xi
         rj = ps[RADIUS, j]
         reach = ri + rj
-        was_active = si[i, k, ACTIVE]
+        was_active = si[k, ACTIVE]
         # Most listed pairs are apart: decide that on squares, without a root.
         if branch.norm_sqr() < reach * reach or was_active == 1:
             distance = branch.norm()
@@ -53,18 +53,18 @@ def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, count: I
                                    roll_moment=vec3(0.0), normal_spring=0.0, sliding=0)
             if ti.static(laws.one_listed_law(law_key)):  # one inlined copy of the law serves both
                 r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_BALL]), params, family, ri, rj, mi, ps[MASS, j],
-                                  overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[i, k, SHEAR],
-                                  sv[i, k, ROLL], was_active, dt)
+                                  overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[k, SHEAR],
+                                  sv[k, ROLL], was_active, dt)
             else:
                 for f in ti.static((BALL_BALL, BALL_PEBBLE, BALL_FACET)):
                     if family == f:
                         r = laws.evaluate(ti.static(laws.family_laws(law_key)[f]), params, f, ri, rj, mi, ps[MASS, j],
-                                          overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[i, k, SHEAR],
-                                          sv[i, k, ROLL], was_active, dt)
-            sv[i, k, SHEAR] = r.shear_spring
-            sv[i, k, ROLL] = r.roll_moment
-            si[i, k, ACTIVE] = 1 if overlap > 0.0 else 0
-            sv[i, k, FORCE] = r.force
-            sv[i, k, TORQUE] = arm_j.cross(r.force) + r.moment
+                                          overlap, normal, rel_velocity, wj - wi, 0.5 * (wi + wj), sv[k, SHEAR],
+                                          sv[k, ROLL], was_active, dt)
+            sv[k, SHEAR] = r.shear_spring
+            sv[k, ROLL] = r.roll_moment
+            si[k, ACTIVE] = 1 if overlap > 0.0 else 0
+            sv[k, FORCE] = r.force
+            sv[k, TORQUE] = arm_j.cross(r.force) + r.moment
             force -= r.force
             torque -= arm_i.cross(r.force) + r.moment

@@ -14,7 +14,7 @@ gravity included in F, v the last mid-step velocity.
 import taichi as ti
 
 from .boundaries import damped
-from .storage import GRAVITY, BALL_FORCE, BALL_TORQUE, F1, F2, I2, INERTIA, MASS, NET_FORCE, RADIUS, REF, V2, V3, W, X
+from .storage import GRAVITY, BALL_FORCE, BALL_TORQUE, F1, F2, I2, INERTIA, MASS, NET_FORCE, RADIUS, REF, V2, W, X
 from .storage import V as VEL
 from .neighbors import FORCE, TORQUE
 
@@ -22,7 +22,7 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, control: F1, ball_count: ti.i32,
+def gather_and_integrate(pv: V2, ps: F2, sv: V2, rev: I2, motion: F1, control: F1, ball_count: ti.i32,
                          alpha: ti.f64, dt: ti.f64):
     """Sum each ball's loads in a fixed order (own sums, then its reverse slots ascending), then integrate it.
 
@@ -30,7 +30,6 @@ def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, control: F
     motion[0] <- max displacement since the last rebuild [m] (rebuild trigger),
     motion[1] <- max speed [m/s] seen since it was last reset.
     """
-    width = sv.shape[1]
     # Kernel-scope maxima: Taichi keeps a thread-local copy per worker (no
     # contended atomics), and a max does not depend on order.
     max_displacement_sq = 0.0
@@ -41,8 +40,8 @@ def gather_and_integrate(pv: V2, ps: F2, sv: V3, rev: I2, motion: F1, control: F
         torque = pv[BALL_TORQUE, j]
         for k in range(rev[j, 0]):
             flat = rev[j, 1 + k]
-            force += sv[flat // width, flat % width, FORCE]
-            torque += sv[flat // width, flat % width, TORQUE]
+            force += sv[flat, FORCE]
+            torque += sv[flat, TORQUE]
         mass = ps[MASS, j]
         force += mass * gravity
         pv[NET_FORCE, j] = force

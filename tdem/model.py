@@ -15,6 +15,7 @@ from . import laws, storage
 from .boundaries import RingGeometry
 from .config import Config, ContactFamilyConfig
 
+from .neighbors import INITIAL_SLOTS_PER_BALL
 from .laws import BALL_BALL, BALL_FACET, BALL_PEBBLE, FAMILY_NAMES  # noqa: F401 - rows of family_params
 
 
@@ -151,7 +152,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         gravity=np.array(config.simulation.gravity, np.float64),
         local_damping=config.damping.local,
         skin=config.neighbors.skin or default_skin(ball_radius),
-        initial_slots=config.neighbors.slots or 12,
+        initial_slots=config.neighbors.slots or INITIAL_SLOTS_PER_BALL,
         rings=rings,
         grips=grips,
     )

@@ -1,22 +1,25 @@
 """Cell-grid neighbour search building a Verlet half list with contact history.
 
-Each ball i owns a row of slots holding partners q > i (balls or pebbles)
-within r_i + r_q + skin, with the pair's history (shear force, rolling moment,
-active flag) in the same slot. A rebuild first copies each row's partners and
-history into a HistoryStash (half a slot set: no loads), then rewrites the
-rows in place and carries each pair's history across by pair key, so history
-survives rebuilds. The reverse
-list (for each particle, the slots where it is the partner) lets forces be
-gathered per particle without float atomics, so runs are bitwise repeatable
-.
+The list is compressed sparse rows (CSR): ball i owns the slots
+start[i] .. start[i] + count[i] - 1 of flat slot arrays, one per partner q > i
+(a ball, a ring pebble or a cap grip) within r_i + r_q + skin, with the pair's
+history (shear force, rolling moment, active flag) in the same slot. Rows take
+only the room they need, so memory follows the mean row length rather than the
+longest row. A rebuild first copies the listed slots into a HistoryStash (no
+loads), counts each row, places the rows with a prefix sum, then writes them
+and carries each pair's history across by pair key, so history survives
+rebuilds. The reverse list (for each particle, the slots where it is the
+partner) lets forces be gathered per particle without float atomics, so runs
+are bitwise repeatable.
 
 Everything runs in parallel and still gives the same lists on every run:
-particles are counted into cells with integer atomics, the cell offsets come
-from a blocked prefix sum, and each cell's (and each reverse row's) entries
-are sorted by index after the scatter, so the order never depends on thread
-scheduling. Buffers that overflow (slots per ball, reverse entries, cells)
-report the size they needed and the host grows them (JAX-MD's partition.py
-pattern): `NeighborSearch.rebuild` answers every overflow before it returns.
+particles are counted into cells with integer atomics, the cell and row
+offsets come from a blocked prefix sum, and each cell's (and each reverse
+row's) entries are sorted by index after the scatter, so the order never
+depends on thread scheduling. Buffers that overflow (slot capacity, reverse
+entries, cells) report the size they needed and the host grows them (JAX-MD's
+partition.py pattern): `NeighborSearch.rebuild` answers every overflow before
+it returns.
 """
 
 
@@ -26,77 +29,139 @@ import numpy as np
 import taichi as ti
 
 from .launch import read
-from .storage import RADIUS, F1, F2, I1, I2, I3, V2, V3, X, View, scalars, vectors
+from .storage import RADIUS, F1, F2, I1, I2, V2, X, View, scalars, vectors
 
 vec3 = ti.math.vec3
 ivec3 = ti.math.ivec3
 
 MAX_CELLS_PER_AXIS = 256
-SCAN_BLOCK = 512  # cells per block of the prefix sum
+SCAN_BLOCK = 512  # entries per block of the prefix sums
+INITIAL_SLOTS_PER_BALL = 6  # list capacity per ball before the first overflow (dense packings list 3-4)
+INITIAL_REVERSE_CAPACITY = 12  # slots naming one particle, before the first overflow
+# The counting pass lists a pair when it is within (1 + COUNT_MARGIN) times its cutoff, the
+# writing pass within the cutoff: a row's room is never less than what the writing pass finds,
+# however the compiler contracts the two passes' arithmetic (fast math may use FMA in one
+# and not the other).
+COUNT_MARGIN = 1.0e-9
 
 # Last index of ContactSlots.sv (vec3) and ContactSlots.si (i32).
 SHEAR, ROLL, FORCE, TORQUE = range(4)
-PARTNER, ACTIVE = range(2)
+PARTNER, ACTIVE, OWNER = range(3)
 
 
 class ContactSlots:
-    """Per-ball slot arrays of one neighbour list, packed.
+    """One neighbour list in CSR form, packed.
 
-    count: (B,) i32 partners in each row.
-    sv: (B, S, 4) vec3 f64: [SHEAR] linear shear force [N], [ROLL] rolling moment
-    [N m], [FORCE] contact force on the partner [N], [TORQUE] moment on the
-    partner about its centre [N m]. si: (B, S, 2) i32: [PARTNER] particle index,
-    [ACTIVE] 1 while in contact. The attributes named after each quantity are
-    host views (shear, roll, force, torque, partner, active).
+    start: (B + 1,) i32, ball i's row begins at slot start[i]; count: (B,) i32 partners listed in
+    it (slots start[i] + count[i] .. start[i + 1] - 1 are unused and cleared); sv: (C, 4) vec3
+    f64: [SHEAR] linear shear force [N], [ROLL] rolling moment [N m], [FORCE] contact force on
+    the partner [N], [TORQUE] moment on the partner about its centre [N m]; si: (C, 3) i32:
+    [PARTNER] particle index, [ACTIVE] 1 while in contact, [OWNER] the row's ball. C is the
+    capacity. The attributes named after each quantity are host views (shear, roll, force,
+    torque, partner, active, owner).
     """
 
-    NAMES = ("count", "partner", "shear", "roll", "active", "force", "torque")
+    # What a checkpoint holds: the loads are rewritten by every step before they are read, the
+    # owners follow from start.
+    NAMES = ("start", "count", "partner", "shear", "roll", "active")
 
-    def __init__(self, ball_count: int, slots: int):
+    def __init__(self, ball_count: int, capacity: int):
         self.ball_count = ball_count
-        self.slots = slots
+        self.capacity = max(int(capacity), 1)
+        self.start = scalars(ti.i32, ball_count + 1)
         self.count = scalars(ti.i32, ball_count)
-        self.sv = vectors(ball_count, slots, 4)
-        self.si = scalars(ti.i32, ball_count, slots, 2)
+        self.sv = vectors(self.capacity, 4)
+        self.si = scalars(ti.i32, self.capacity, 3)
         self.shear, self.roll, self.force, self.torque = (View(self.sv, k) for k in range(4))
-        self.partner, self.active = View(self.si, PARTNER), View(self.si, ACTIVE)
+        self.partner, self.active, self.owner = (View(self.si, k) for k in range(3))
+
+    def used(self) -> int:
+        """Slots up to the end of the last row."""
+        return int(read(self.start, self.ball_count))
 
     def live(self) -> np.ndarray:
-        """(B, S) bool: listed (k < count) and in contact. Entries past a row's count are zero
-        (build_rows clears them)."""
-        listed = self.count.to_numpy()[: self.ball_count, None] > np.arange(self.slots)
-        return listed & (self.active.to_numpy()[: self.ball_count] == 1)
+        """(used,) bool: slots in contact (unused slots are cleared, so never active)."""
+        return self.active.to_numpy()[: self.used()] == 1
+
+    def live_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ball, partner, slot) of each slot in contact, in slot order."""
+        index = np.flatnonzero(self.live())
+        si = self.si.to_numpy()
+        return si[index, OWNER], si[index, PARTNER], index
+
+    def rows(self) -> np.ndarray:
+        """(B,) partners listed in each row (a host copy of count)."""
+        return self.count.to_numpy()[: self.ball_count]
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Fill from a checkpoint's ``slots_<name>`` arrays (NAMES)."""
+        for name in self.NAMES:
+            getattr(self, name).from_numpy(arrays[f"slots_{name}"])
+        start = arrays["slots_start"]
+        owner = np.zeros(self.capacity, np.int32)
+        owner[: start[-1]] = np.repeat(np.arange(self.ball_count, dtype=np.int32), np.diff(start))
+        self.owner.from_numpy(owner)
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "ContactSlots":
+        """The list a checkpoint holds: CSR, or the per-ball rows (B, S) of checkpoints written
+        before the list was CSR (converted: listed slots kept in row order)."""
+        if arrays["slots_partner"].ndim == 1:
+            slots = cls(len(arrays["slots_count"]), len(arrays["slots_partner"]))
+            slots.load_arrays(arrays)
+            return slots
+        count = arrays["slots_count"].astype(np.int32)
+        listed = count[:, None] > np.arange(arrays["slots_partner"].shape[1])
+        converted = {f"slots_{name}": arrays[f"slots_{name}"][listed]
+                     for name in ("partner", "shear", "roll", "active")}
+        converted["slots_start"] = np.concatenate([[0], np.cumsum(count)]).astype(np.int32)
+        converted["slots_count"] = count
+        slots = cls(len(count), max(int(count.sum()), 1))
+        slots.load_arrays({k: _padded(v, slots.capacity) if k not in ("slots_start", "slots_count") else v
+                           for k, v in converted.items()})
+        return slots
+
+
+def _padded(values: np.ndarray, length: int) -> np.ndarray:
+    out = np.zeros((length,) + values.shape[1:], values.dtype)
+    out[: len(values)] = values
+    return out
 
 
 class HistoryStash:
-    """What a rebuild carries from the list it replaces: count (B,), hv (B, S, 2) vec3 [SHEAR, ROLL],
-    hi (B, S, 2) i32 [PARTNER, ACTIVE] (the same last indices as ContactSlots, without the loads)."""
+    """What a rebuild carries from the list it replaces: start (B + 1,), count (B,), hv (C, 2) vec3
+    [SHEAR, ROLL], hi (C, 2) i32 [PARTNER, ACTIVE] (the same last indices as ContactSlots, without
+    the loads and owners)."""
 
-    def __init__(self, ball_count: int, slots: int):
-        self.slots = slots
+    def __init__(self, ball_count: int, capacity: int):
+        self.capacity = capacity
+        self.start = scalars(ti.i32, ball_count + 1)
         self.count = scalars(ti.i32, ball_count)
-        self.hv = vectors(ball_count, slots, 2)
-        self.hi = scalars(ti.i32, ball_count, slots, 2)
+        self.hv = vectors(capacity, 2)
+        self.hi = scalars(ti.i32, capacity, 2)
 
     def arrays(self) -> list:
-        return [self.count, self.hv, self.hi]
+        return [self.start, self.count, self.hv, self.hi]
 
 
 @ti.kernel
-def stash_history(count: I1, sv: V3, si: I3, ball_count: ti.i32, stash_count: I1, hv: V3, hi: I3):
-    """Copy each row's listed partners, history and active flags into the stash."""
+def stash_history(start: I1, count: I1, sv: V2, si: I2, ball_count: ti.i32, stash_start: I1, stash_count: I1,
+                  hv: V2, hi: I2):
+    """Copy each row's place, listed partners, history and active flags into the stash."""
+    for i in range(ball_count + 1):
+        stash_start[i] = start[i]
     for i in range(ball_count):
         stash_count[i] = count[i]
-        for k in range(count[i]):
-            hv[i, k, SHEAR] = sv[i, k, SHEAR]
-            hv[i, k, ROLL] = sv[i, k, ROLL]
-            hi[i, k, PARTNER] = si[i, k, PARTNER]
-            hi[i, k, ACTIVE] = si[i, k, ACTIVE]
+        for s in range(start[i], start[i] + count[i]):
+            hv[s, SHEAR] = sv[s, SHEAR]
+            hv[s, ROLL] = sv[s, ROLL]
+            hi[s, PARTNER] = si[s, PARTNER]
+            hi[s, ACTIVE] = si[s, ACTIVE]
 
 
 class ReverseList:
-    """For each particle q, rev[q, 0] = how many slots name it as partner, rev[q, 1:] their flat
-    indices (i * S + k), ascending. count and slot are host views."""
+    """For each particle q, rev[q, 0] = how many slots name it as partner, rev[q, 1:] those slots'
+    indices, ascending. count and slot are host views."""
 
     def __init__(self, particle_count: int, capacity: int):
         self.capacity = capacity
@@ -113,8 +178,36 @@ class CellGrid:
         self.cell_of = scalars(ti.i32, particle_count)
         self.cell_start = scalars(ti.i32, cell_count + 1)
         self.cell_fill = scalars(ti.i32, cell_count)
-        self.block_offset = scalars(ti.i32, (cell_count + SCAN_BLOCK - 1) // SCAN_BLOCK + 1)
+        self.block_offset = scalars(ti.i32, _blocks(cell_count) + 1)
         self.cell_particles = scalars(ti.i32, particle_count)
+
+
+def _blocks(n: int) -> int:
+    return (n + SCAN_BLOCK - 1) // SCAN_BLOCK
+
+
+@ti.func
+def exclusive_scan(values: ti.template(), n: ti.i32, block_offset: ti.template()):
+    """values[0..n) counts -> their exclusive prefix sums in place, values[n] = the total.
+
+    Blocked: within blocks of SCAN_BLOCK in parallel, then over the block totals, then the
+    block offsets added back (the same result on every run). block_offset: ceil(n / SCAN_BLOCK)
+    + 1 entries, the first zero. Call at a kernel's top level (its loops are the kernel's parallel loops).
+    """
+    blocks = (n + SCAN_BLOCK - 1) // SCAN_BLOCK
+    for b in range(blocks):
+        running = 0
+        for c in range(b * SCAN_BLOCK, ti.min(n, (b + 1) * SCAN_BLOCK)):
+            value = values[c]
+            values[c] = running
+            running += value
+        block_offset[b + 1] = running
+    ti.loop_config(serialize=True)
+    for b in range(blocks):
+        block_offset[b + 1] += block_offset[b]
+    for c in range(n):
+        values[c] += block_offset[c // SCAN_BLOCK]
+    values[n] = block_offset[blocks]
 
 
 @ti.kernel
@@ -140,28 +233,14 @@ def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: ve
                   dims: ivec3, cell_of: I1, cell_start: I1, cell_fill: I1, block_offset: I1, cell_particles: I1):
     """Counting sort of particles by cell; ascending particle index within a cell."""
     for c in range(cell_count):
+        cell_start[c] = 0
         cell_fill[c] = 0
     for i in range(particle_count):
         cell = cell_coords(pv[X, i], origin, cell_size, dims)
         flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
         cell_of[i] = flat
-        ti.atomic_add(cell_fill[flat], 1)
-    # Blocked exclusive prefix sum of the counts: within blocks in parallel,
-    # then over the block totals, then the block offsets added back.
-    blocks = (cell_count + SCAN_BLOCK - 1) // SCAN_BLOCK
-    for b in range(blocks):
-        running = 0
-        for c in range(b * SCAN_BLOCK, ti.min(cell_count, (b + 1) * SCAN_BLOCK)):
-            cell_start[c] = running
-            running += cell_fill[c]
-        block_offset[b + 1] = running
-    ti.loop_config(serialize=True)
-    for b in range(blocks):
-        block_offset[b + 1] += block_offset[b]
-    for c in range(cell_count):
-        cell_start[c] += block_offset[c // SCAN_BLOCK]
-        cell_fill[c] = 0
-    cell_start[cell_count] = block_offset[blocks]
+        ti.atomic_add(cell_start[flat], 1)
+    exclusive_scan(cell_start, cell_count, block_offset)
     for i in range(particle_count):
         cell = cell_of[i]
         cell_particles[cell_start[cell] + ti.atomic_add(cell_fill[cell], 1)] = i
@@ -177,18 +256,10 @@ def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: ve
 
 
 @ti.kernel
-def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
-               origin: vec3, cell_size: ti.f64, dims: ivec3, cell_start: I1, cell_particles: I1,
-               old_count: I1, old_sv: V3, old_si: I3, new_count: I1, new_sv: V3, new_si: I3, needed: I1):
-    """Fill each ball's row with partners q > i within r_i + r_q + skin.
-
-    History is copied from the old row (a HistoryStash: old_sv holds [SHEAR, ROLL])
-    when the pair was already listed; the slot load starts at zero (the contact
-    kernel fills active slots) and slots past the new count are cleared.
-    needed[0] receives the largest row length asked for (overflow check).
-    """
-    slots = new_si.shape[1]
-    most = 0
+def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
+               cell_start: I1, cell_particles: I1, start: I1, block_offset: I1):
+    """start <- each row's room: the partners q > i within (1 + COUNT_MARGIN) (r_i + r_q + skin),
+    placed by an exclusive prefix sum (start[ball_count] = slots needed)."""
     for i in range(ball_count):
         xi = pv[X, i]
         ri = ps[RADIUS, i]
@@ -200,47 +271,82 @@ def build_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64,
                 flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
                 for s in range(cell_start[flat], cell_start[flat + 1]):
                     q = cell_particles[s]
-                    cutoff = ri + ps[RADIUS, q] + skin
+                    cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + COUNT_MARGIN)
                     if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
-                        if n < slots:
-                            new_si[i, n, PARTNER] = q
-                            for v in ti.static(range(4)):
-                                new_sv[i, n, v] = vec3(0.0)
-                            new_si[i, n, ACTIVE] = 0
-                            for k in range(old_count[i]):
-                                if old_si[i, k, PARTNER] == q:
-                                    new_sv[i, n, SHEAR] = old_sv[i, k, SHEAR]
-                                    new_sv[i, n, ROLL] = old_sv[i, k, ROLL]
-                                    new_si[i, n, ACTIVE] = old_si[i, k, ACTIVE]
                         n += 1
-        new_count[i] = ti.min(n, slots)
-        for k in range(ti.min(n, slots), slots):
-            for v in ti.static(range(4)):
-                new_sv[i, k, v] = vec3(0.0)
-            new_si[i, k, PARTNER] = 0
-            new_si[i, k, ACTIVE] = 0
-        ti.atomic_max(most, n)
-    needed[0] = most
+        start[i] = n
+    exclusive_scan(start, ball_count, block_offset)
 
 
 @ti.kernel
-def build_reverse(count: I1, si: I3, ball_count: ti.i32, particle_count: ti.i32, rev: I2, needed: I1):
-    """For each particle, list the slots (i * S + k) naming it as partner, in ascending slot order."""
-    width = si.shape[1]
+def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
+              cell_start: I1, cell_particles: I1, old_start: I1, old_count: I1, old_sv: V2, old_si: I2,
+              start: I1, count: I1, sv: V2, si: I2, short: I1):
+    """Write each ball's row (rows placed by count_rows): partners q > i within r_i + r_q + skin.
+
+    History is copied from the old row (a HistoryStash: old_sv holds [SHEAR, ROLL]) when the
+    pair was already listed; the slot load starts at zero (the contact kernel fills active
+    slots) and the row's unused room is cleared. short[0] <- 1 when a row found more partners
+    than its room (never, by COUNT_MARGIN; the host treats it as an internal error).
+    """
+    # A plain flag, not a kernel-scope counter: with a counter summed inside this loop the
+    # SPIR-V backends (seen on Mesa's CPU Vulkan driver) lost the rows' count[i] writes.
+    short[0] = 0
+    for i in range(ball_count):
+        xi = pv[X, i]
+        ri = ps[RADIUS, i]
+        home = cell_coords(xi, origin, cell_size, dims)
+        base = start[i]
+        room = start[i + 1] - base
+        n = 0
+        for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
+            cell = home + ivec3(dx, dy, dz)
+            if (cell >= 0).all() and (cell < dims).all():
+                flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+                for s in range(cell_start[flat], cell_start[flat + 1]):
+                    q = cell_particles[s]
+                    cutoff = ri + ps[RADIUS, q] + skin
+                    if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+                        if n < room:
+                            slot = base + n
+                            si[slot, PARTNER] = q
+                            si[slot, OWNER] = i
+                            for v in ti.static(range(4)):
+                                sv[slot, v] = vec3(0.0)
+                            si[slot, ACTIVE] = 0
+                            for k in range(old_start[i], old_start[i] + old_count[i]):
+                                if old_si[k, PARTNER] == q:
+                                    sv[slot, SHEAR] = old_sv[k, SHEAR]
+                                    sv[slot, ROLL] = old_sv[k, ROLL]
+                                    si[slot, ACTIVE] = old_si[k, ACTIVE]
+                            n += 1
+                        else:
+                            short[0] = 1
+        count[i] = n
+        for slot in range(base + n, base + room):
+            for v in ti.static(range(4)):
+                sv[slot, v] = vec3(0.0)
+            si[slot, PARTNER] = 0
+            si[slot, ACTIVE] = 0
+            si[slot, OWNER] = i
+
+
+@ti.kernel
+def build_reverse(start: I1, count: I1, si: I2, ball_count: ti.i32, particle_count: ti.i32, rev: I2, needed: I1):
+    """For each particle, list the slots naming it as partner, in ascending slot order."""
     capacity = rev.shape[1] - 1
     for q in range(particle_count):
         rev[q, 0] = 0
     # One thread per slot, not a loop over each row's count: Mesa's CPU Vulkan
     # driver loses atomic increments made inside loops whose trip count differs
     # between threads (the order is restored by the sort below either way).
-    for flat in range(ball_count * width):
-        i = flat // width
-        k = flat % width
-        if k < count[i]:
-            q = si[i, k, PARTNER]
+    for slot in range(start[ball_count]):
+        i = si[slot, OWNER]
+        if slot < start[i] + count[i]:
+            q = si[slot, PARTNER]
             m = ti.atomic_add(rev[q, 0], 1)
             if m < capacity:
-                rev[q, 1 + m] = flat
+                rev[q, 1 + m] = slot
     most = 0
     for q in range(particle_count):
         ti.atomic_max(most, rev[q, 0])
@@ -267,6 +373,7 @@ class NeighborSearch:
         self._needed = scalars(ti.i32, 1)
         self.grid: CellGrid | None = None
         self.stash: HistoryStash | None = None  # the list a rebuild replaces, its history only
+        self._row_blocks = None  # block totals of the rows' prefix sum
         self.rebuild_count = 0
 
     def _layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
@@ -295,17 +402,24 @@ class NeighborSearch:
         d = ti.math.ivec3(*dims.tolist())
         bin_particles(pv, self.particle_count, cell_count, o, cell_size, d, grid.cell_of, grid.cell_start,
                       grid.cell_fill, grid.block_offset, grid.cell_particles)
-        if self.stash is None or self.stash.slots != slots.slots:
-            self.stash = HistoryStash(ball_count, slots.slots)
+        if self.stash is None or self.stash.capacity != slots.capacity:
+            self.stash = HistoryStash(ball_count, slots.capacity)
         stash = self.stash
-        stash_history(slots.count, slots.sv, slots.si, ball_count, stash.count, stash.hv, stash.hi)
-        while True:
-            build_rows(pv, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles,
-                       stash.count, stash.hv, stash.hi, slots.count, slots.sv, slots.si, self._needed)
-            needed = int(read(self._needed, 0))
-            if needed <= slots.slots:
-                break
-            slots = ContactSlots(ball_count, _grown(needed))  # the stash still holds the old list
+        stash_history(slots.start, slots.count, slots.sv, slots.si, ball_count, stash.start, stash.count, stash.hv,
+                      stash.hi)
+        if self._row_blocks is None or self._row_blocks.shape[0] < _blocks(ball_count) + 1:
+            self._row_blocks = scalars(ti.i32, _blocks(ball_count) + 1)
+        grid_args = (pv, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles)
+        count_rows(*grid_args, slots.start, self._row_blocks)
+        needed = slots.used()
+        if needed > slots.capacity:  # the stash still holds the old list
+            grown = ContactSlots(ball_count, _grown(needed))
+            count_rows(*grid_args, grown.start, self._row_blocks)
+            slots = grown
+        fill_rows(*grid_args, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count, slots.sv,
+                  slots.si, self._needed)
+        if read(self._needed, 0):
+            raise RuntimeError("neighbour rows: the writing pass found more partners than the counting pass")
         self.rebuild_count += 1
         return slots, self.reverse_for(slots, reverse)
 
@@ -314,7 +428,8 @@ class NeighborSearch:
         capacity = reverse.capacity
         while True:
             rev = reverse if capacity == reverse.capacity else ReverseList(self.particle_count, capacity)
-            build_reverse(slots.count, slots.si, slots.ball_count, self.particle_count, rev.rev, self._needed)
+            build_reverse(slots.start, slots.count, slots.si, slots.ball_count, self.particle_count, rev.rev,
+                          self._needed)
             needed = int(read(self._needed, 0))
             if needed <= capacity:
                 return rev

@@ -61,10 +61,8 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     position = position_all[:b]
     radius = s.radii()
     slots = s.slots
-    active = slots.live()
-    rows, cols = np.nonzero(active)
-    partner = slots.partner.to_numpy()[:b][rows, cols]
-    force = slots.force.to_numpy()[:b][rows, cols]
+    rows, partner, index = slots.live_pairs()
+    force = slots.force.to_numpy()[index]
     branch = position_all[partner] - position[rows]
     distance = np.linalg.norm(branch, axis=1)
     normal = branch / np.where(distance > 0, distance, 1.0)[:, None]

@@ -35,8 +35,8 @@ def _step_kernel(law_key: str, ring_kind: int):
     arguments: a compute graph takes only ndarrays and scalars)."""
 
     @ti.kernel
-    def step_kernel(pv: V2, ps: F2, motion: F1, count: I1, sv: V3,
-                    si: I3, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
+    def step_kernel(pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2,
+                    si: I2, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
                     pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1, grip_load: V2,
                     params: F2,
                     control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
@@ -55,7 +55,7 @@ def _step_kernel(law_key: str, ring_kind: int):
             mi = ps[MASS, i]
             force = vec3(0.0)
             torque = vec3(0.0)
-            contacts.listed_contacts(law_key, params, pv, ps, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
+            contacts.listed_contacts(law_key, params, pv, ps, start, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
                                      ri, mi, force, torque)
             boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, facet_velocity, facet_count, dt, i, xi, vi,
                                             wi, ri, mi, force, torque)
@@ -185,7 +185,7 @@ class Simulation:
         m, s, c = self.model, self.state, self.control
         planes, rings, slots = s.planes, s.rings, s.slots
         ring_count, per_ring, height, inner = self._ring_scalars
-        return (s.pv, s.ps, s.motion, slots.count, slots.sv, slots.si, s.reverse.rev,
+        return (s.pv, s.ps, s.motion, slots.start, slots.count, slots.sv, slots.si, s.reverse.rev,
                 planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
                 m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap, s.grips.load,
                 c.params, c.values,
@@ -211,8 +211,7 @@ class Simulation:
         b = self.model.ball_count
         net = np.linalg.norm(self.state.net_force.to_numpy()[:b], axis=1).mean()
         slots = self.state.slots
-        active = slots.live()
-        forces = [np.linalg.norm(slots.force.to_numpy()[:b][active], axis=1)]
+        forces = [np.linalg.norm(slots.force.to_numpy()[: slots.used()][slots.live()], axis=1)]
         facet_active = self.state.facet_active.to_numpy()[:b] == 1
         forces.append(np.linalg.norm(self.state.facet_force.to_numpy()[:b][facet_active], axis=1))
         all_forces = np.concatenate(forces)
@@ -252,7 +251,7 @@ class Simulation:
     def device_bytes(self) -> int:
         """Bytes of the solver's device arrays (state, contact list, reverse list, cell grid, boundaries)."""
         s = self.state
-        arrays = [s.pv, s.ps, s.motion, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
+        arrays = [s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
                   s.planes.fg, s.planes.fv, s.planes.fa, s.planes.block_load, s.rings.rv, s.rings.bv, s.rings.bi,
                   s.rings.block, self.model.pebble_offset, self.model.ring_mass]
         grid = self.search.grid

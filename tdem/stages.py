@@ -335,13 +335,10 @@ class Servo:
 
 def max_overlap_ratio(sim: Simulation) -> float:
     """Largest contact overlap / smaller radius over ball contacts [-]."""
-    m, s = sim.model, sim.state
-    b = m.ball_count
-    active = s.slots.live()
-    rows, cols = np.nonzero(active)
+    s = sim.state
+    rows, partner, _ = s.slots.live_pairs()
     if not len(rows):
         return 0.0
-    partner = s.slots.partner.to_numpy()[:b][rows, cols]
     pos = s.position.to_numpy()
     radius = s.radii()
     overlap = radius[rows] + radius[partner] - np.linalg.norm(pos[partner] - pos[rows], axis=1)

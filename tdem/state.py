@@ -16,7 +16,7 @@ from .launch import launcher, set_vector
 from .storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X, View,
                      scalars, vectors)
 from .model import Model
-from .neighbors import ContactSlots, ReverseList
+from .neighbors import INITIAL_REVERSE_CAPACITY, ContactSlots, ReverseList
 
 
 
@@ -42,7 +42,7 @@ class State:
     # What a checkpoint holds (ball_force and ball_torque are rewritten by every step before use).
     ARRAYS = ("position", "velocity", "spin", "reference_position", "net_force", "radius", "mass", "inertia",
               "motion")
-    SLOT_ARRAYS = ("count", "partner", "shear", "roll", "active")
+    SLOT_ARRAYS = ContactSlots.NAMES
     VIEWS = {"position": ("pv", X), "velocity": ("pv", V), "spin": ("pv", W), "reference_position": ("pv", REF),
              "ball_force": ("pv", BALL_FORCE), "ball_torque": ("pv", BALL_TORQUE), "net_force": ("pv", NET_FORCE),
              "radius": ("ps", RADIUS), "mass": ("ps", MASS), "inertia": ("ps", INERTIA)}
@@ -70,8 +70,8 @@ class State:
         for boundary in self.boundaries:
             for key, view in boundary.views().items():
                 setattr(self, key, view)
-        self.slots = ContactSlots(b, model.initial_slots)
-        self.reverse = ReverseList(p, model.initial_slots)
+        self.slots = ContactSlots(b, model.initial_slots * b)
+        self.reverse = ReverseList(p, INITIAL_REVERSE_CAPACITY)
         self.step = 0
         self.steps_to_check = 0
         self.needs_rebuild = True
@@ -97,10 +97,7 @@ class State:
         for boundary in self.boundaries:
             for key, view in boundary.views().items():
                 view.from_numpy(arrays[key])
-        slots = ContactSlots(self.slots.ball_count, arrays["slots_partner"].shape[1])  # (B, S)
-        for name in self.SLOT_ARRAYS:
-            getattr(slots, name).from_numpy(arrays[f"slots_{name}"])
-        self.slots = slots
+        self.slots = ContactSlots.from_arrays(arrays)
         self.step, self.steps_to_check, needs_rebuild = (int(v) for v in arrays["counters"])
         self.needs_rebuild = bool(needs_rebuild)
 

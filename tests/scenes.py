@@ -235,18 +235,31 @@ def brute_force_pairs(position: np.ndarray, radius: np.ndarray, skin: float) -> 
 
 def listed_pairs(sim) -> list[tuple[int, int]]:
     """The neighbour half list as (i, partner) pairs, duplicates kept."""
-    count = sim.state.slots.count.to_numpy()[: sim.model.ball_count]
-    partner = sim.state.slots.partner.to_numpy()
-    return [(i, int(partner[i, k])) for i in range(len(count)) for k in range(count[i])]
+    slots = sim.state.slots
+    start, count = slots.start.to_numpy(), slots.count.to_numpy()
+    partner = slots.partner.to_numpy()
+    return [(i, int(partner[s])) for i in range(len(count)) for s in range(start[i], start[i] + count[i])]
 
 
 def slot_of(sim, i: int, j: int) -> int:
-    """Slot index of pair (i, j > i) in row i; -1 when not listed."""
-    count = sim.state.slots.count.to_numpy()
-    partner = sim.state.slots.partner.to_numpy()
-    hits = [k for k in range(count[i]) if partner[i, k] == j]
+    """Slot (flat index into the list's arrays) of pair (i, j > i); -1 when not listed."""
+    slots = sim.state.slots
+    start, count = slots.start.to_numpy(), slots.count.to_numpy()
+    partner = slots.partner.to_numpy()
+    hits = [s for s in range(start[i], start[i] + count[i]) if partner[s] == j]
     assert len(hits) <= 1, f"pair ({i}, {j}) listed {len(hits)} times"
     return hits[0] if hits else -1
+
+
+def listed_slots(arrays: dict) -> np.ndarray:
+    """(C,) bool: the slots of a checkpoint's list (State.to_arrays) that hold a listed pair."""
+    start, count = arrays["slots_start"], arrays["slots_count"]
+    slot = np.arange(len(arrays["slots_partner"]))
+    owner = np.searchsorted(start, slot, side="right") - 1
+    inside = owner < len(count)
+    listed = np.zeros(len(slot), bool)
+    listed[inside] = slot[inside] < start[owner[inside]] + count[owner[inside]]
+    return listed
 
 
 def random_cloud(n: int, r_min: float, r_max: float, box: float, rng, *, max_overlap: float = 0.0):

@@ -68,11 +68,11 @@ def test_same_config_gives_identical_state(reference_run):
 
 
 def valid_slots(arrays):
-    """Slot tables with the entries past each row's count (not part of the state) zeroed."""
+    """Slot tables with the slots outside the rows' listed entries (not part of the state) zeroed."""
     out = dict(arrays)
-    keep = arrays["slots_count"][:, None] > np.arange(arrays["slots_partner"].shape[1])
+    keep = scenes.listed_slots(arrays)
     for name in ("slots_partner", "slots_shear", "slots_roll", "slots_active"):
-        mask = keep if arrays[name].ndim == 2 else keep[..., None]
+        mask = keep if arrays[name].ndim == 1 else keep[..., None]
         out[name] = np.where(mask, arrays[name], 0).astype(arrays[name].dtype)
     return out
 
@@ -85,6 +85,30 @@ def test_restore_mid_run_continues_bit_for_bit(reference_run):
     # Every dynamic quantity identical; the slot tables compared where they hold pairs
     # (entries past a row's count are scratch left over from earlier rebuilds).
     assert_same_arrays(valid_slots(sim.state.to_arrays()), valid_slots(reference_run["end"]))
+
+
+def test_checkpoint_with_per_ball_rows_continues_bit_for_bit(reference_run):
+    """A checkpoint written before the list was CSR holds per-ball rows (B, S): it loads into the
+    same list and continues as the uninterrupted run."""
+    middle = reference_run["middle"]
+    start, count = middle["slots_start"], middle["slots_count"]
+    width = int(count.max()) + 2  # room past each row's count, as the per-ball tables had
+    old = {k: v for k, v in middle.items() if not k.startswith("slots_")}
+    old["slots_count"] = count
+    for name in ("partner", "shear", "roll", "active"):
+        flat = middle[f"slots_{name}"]
+        rows = np.zeros((len(count), width) + flat.shape[1:], flat.dtype)
+        for i in range(len(count)):
+            rows[i, : count[i]] = flat[start[i]: start[i] + count[i]]
+        old[f"slots_{name}"] = rows
+    _, sim = scenes.build(reference_run["text"])
+    sim.restore(old)
+    sim.step(HALF)
+    end, ref = sim.state.to_arrays(), reference_run["end"]
+    for name in ("position", "velocity", "spin"):
+        assert np.array_equal(end[name], ref[name]), name
+    listed = scenes.listed_slots(end)
+    assert np.array_equal(end["slots_shear"][listed], ref["slots_shear"][scenes.listed_slots(ref)])
 
 
 def test_restore_mid_run_exports_identical_arrays(reference_run):

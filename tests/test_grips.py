@@ -136,8 +136,7 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
     # kn x overlap with kn = pi E r_min^2 / (r1 + r2) of the ball_facet family (E = 3e7, not
     # ball_pebble's 4e7 or ball_ball's 1.5e7), and the shear force within its friction (0.9).
     s = sim.state
-    rows, cols = np.nonzero(s.slots.live())
-    partner = s.slots.partner.to_numpy()[: m.ball_count][rows, cols]
+    rows, partner, index = s.slots.live_pairs()
     on_grip = partner >= m.grip_start
     assert on_grip.sum() > 20
     i, j = rows[on_grip], partner[on_grip]
@@ -147,7 +146,7 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
     branch = x[j] - x[i]
     distance = np.linalg.norm(branch, axis=1)
     normal = branch / distance[:, None]
-    force = s.slots.force.to_numpy()[: m.ball_count][rows, cols][on_grip]
+    force = s.slots.force.to_numpy()[index][on_grip]
     normal_force = np.einsum("ij,ij->i", force, normal)
     emod = m.family_params[BALL_FACET, laws.EMOD]
     assert emod == 3.0e7
@@ -222,7 +221,7 @@ def test_a_glued_run_stopped_while_generating_resumes_bit_for_bit():
     run, stage_list = build()
     stages.run_stages(run, stage_list, resume=runner.restore_run(run, arrays, meta))
     a, b = run.sim.export_arrays(), reference.sim.export_arrays()
-    listed = np.arange(a["slots_partner"].shape[1])[None, :] < a["slots_count"][:, None]
+    listed = scenes.listed_slots(a)
     slot_names = ("slots_partner", "slots_shear", "slots_roll", "slots_active")
     assert [k for k in slot_names if a[k][listed].tobytes() != b[k][listed].tobytes()] == []
     assert [k for k in a if k not in slot_names and a[k].tobytes() != b[k].tobytes()] == []

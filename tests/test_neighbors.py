@@ -109,12 +109,15 @@ def test_first_check_interval_accounts_for_initial_velocities():
 
 def test_slot_overflow_grows_capacity():
     position, radius = polydisperse()
-    _, sim = scenes.build(cloud_toml(position, radius, neighbors=dict(slots=2)))
-    assert sim.state.slots.partner.shape[1] == 2
+    # A skin of one largest radius lists well over one partner per ball: the list of one slot
+    # per ball overflows.
+    _, sim = scenes.build(cloud_toml(position, radius, neighbors=dict(slots=1, skin=1.0e-3)))
+    balls = sim.model.ball_count
+    assert sim.state.slots.capacity == balls
     sim.rebuild()
     check_half_list(sim, position, radius)
-    counts = sim.state.slots.count.to_numpy()
-    assert counts.max() > 2 and sim.state.slots.partner.shape[1] >= counts.max()
+    counts = sim.state.slots.rows()
+    assert counts.sum() > balls and sim.state.slots.capacity >= counts.sum()
 
 
 @pytest.mark.parametrize("big_first", [True, False])
@@ -174,7 +177,7 @@ def test_shear_history_survives_rebuild_in_a_new_slot():
     sim.step(40)
     slot_before = scenes.slot_of(sim, 0, 2)
     assert slot_before == 1 and scenes.slot_of(sim, 0, 1) == 0  # the bystander comes first
-    shear_before = sim.state.slots.shear.to_numpy()[0, slot_before].copy()
+    shear_before = sim.state.slots.shear.to_numpy()[slot_before].copy()
     ks = scenes.kn_ball_ball(1.0e8, 1.0e-3, 1.0e-3)
     # 40 steps of v_t dt loading: ~ks v_t t along -y, less the slowdown of the slip by that same force
     # (sqrt(ks / m_eff) t ~ 0.3 rad of the tangential oscillation): between 1/2 and 1 times ks v_t t.
@@ -187,17 +190,17 @@ def test_shear_history_survives_rebuild_in_a_new_slot():
     sim.rebuild()
     slot_after = scenes.slot_of(sim, 0, 2)
     assert slot_after == 0
-    np.testing.assert_array_equal(sim.state.slots.shear.to_numpy()[0, slot_after], shear_before)
-    assert sim.state.slots.active.to_numpy()[0, slot_after] == 1
+    np.testing.assert_array_equal(sim.state.slots.shear.to_numpy()[slot_after], shear_before)
+    assert sim.state.slots.active.to_numpy()[slot_after] == 1
 
     # Continuing gives bit for bit the run that never had a bystander nearby.
     _, ref = scenes.build(sheared_pair_toml(bystander_near=False))
     ref.step(40)
     sim.step(40)
     ref.step(40)
-    assert sim.state.slots.active.to_numpy()[0, scenes.slot_of(sim, 0, 2)] == 1  # still in contact
+    assert sim.state.slots.active.to_numpy()[scenes.slot_of(sim, 0, 2)] == 1  # still in contact
     for name in ("position", "velocity", "spin"):
         a, b = getattr(sim.state, name).to_numpy(), getattr(ref.state, name).to_numpy()
         np.testing.assert_array_equal(a[[0, 2]], b[[0, 2]])
-    np.testing.assert_array_equal(sim.state.slots.shear.to_numpy()[0, scenes.slot_of(sim, 0, 2)],
-                                  ref.state.slots.shear.to_numpy()[0, scenes.slot_of(ref, 0, 2)])
+    np.testing.assert_array_equal(sim.state.slots.shear.to_numpy()[scenes.slot_of(sim, 0, 2)],
+                                  ref.state.slots.shear.to_numpy()[scenes.slot_of(ref, 0, 2)])

@@ -133,7 +133,8 @@ def test_a_run_stopped_inside_the_friction_loop_resumes_bit_for_bit():
     a, b = run.sim.export_arrays(), reference.sim.export_arrays()
     # Slot entries past a row's count are leftovers of earlier lists (never read): compare listed ones.
     assert a["slots_count"].tobytes() == b["slots_count"].tobytes()
-    listed = np.arange(a["slots_partner"].shape[1])[None, :] < a["slots_count"][:, None]
+    assert a["slots_start"].tobytes() == b["slots_start"].tobytes()
+    listed = scenes.listed_slots(a)
     slot_names = ("slots_partner", "slots_shear", "slots_roll", "slots_active")
     assert [k for k in slot_names if a[k][listed].tobytes() != b[k][listed].tobytes()] == []
     assert [k for k in a if k not in slot_names and a[k].tobytes() != b[k].tobytes()] == []

@@ -131,5 +131,4 @@ def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
     for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
                  "cap_state", "slots_shear", "slots_roll"):
         assert_close(cpu[name], gpu[name], name)
-    assert np.array_equal(cpu["slots_active"] * (cpu["slots_count"][:, None] > np.arange(cpu["slots_active"].shape[1])),
-                          gpu["slots_active"] * (gpu["slots_count"][:, None] > np.arange(gpu["slots_active"].shape[1])))
+    assert np.array_equal(cpu["slots_active"] * scenes.listed_slots(cpu), gpu["slots_active"] * scenes.listed_slots(gpu))

@@ -141,9 +141,9 @@ def main() -> None:
 
     step_ms = wall / args.steps * 1e3
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}")
-    rows = sim.state.slots.count.to_numpy()[:n]
-    print(f"balls: {n}, box {box * 1e3:.1f} mm, slots/ball {sim.state.slots.slots} (rows hold {rows.mean():.2f} on "
-          f"average, {rows.max()} at most), contacts per particle {contacts_pp:.2f}")
+    rows = sim.state.slots.rows()
+    print(f"balls: {n}, box {box * 1e3:.1f} mm, slot capacity/ball {sim.state.slots.capacity / n:.2f} (rows hold "
+          f"{rows.mean():.2f} on average, {rows.max()} at most), contacts per particle {contacts_pp:.2f}")
     print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s")
     print(f"per step {step_ms:.3f} ms (median of {chunks} chunks; best {best / args.steps * 1e3:.3f} ms) over "
           f"{args.steps} steps, {rebuilds} rebuilds")
