@@ -406,7 +406,10 @@ def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
 # the caps' grips (only with glued or ridged caps), done.
 EXPAND, LOOP, DONE, SEAT = 0, 1, 2, 3
 # Seating ends when the top cap's stress is back within this fraction of the stage's servo stress.
-SEAT_TOLERANCE = 0.1
+# Not tighter: the proportional servo pressing the grips into a packing that still creeps under
+# them holds below its target by the creep rate over its gain (seen: 12-15 % below, steadily,
+# for 60,000 steps at an unbalanced ratio under 0.01, in tests/test_grips.py's glued specimen).
+SEAT_TOLERANCE = 0.25
 
 
 class GenerateStage(Stage):
@@ -499,8 +502,13 @@ class GenerateStage(Stage):
         if (run.sim.state.step - self.loop_start) % cfg.check_every:
             return
         self.ratio = run.sim.unbalanced_force_ratio()
+        # Two stop measures, progress in either is progress: released onto its grips the top cap
+        # first loses load and the servo takes it back while the packing calms, and the
+        # unbalanced ratio taken just after the release is lower than it is a little later.
+        gap = abs(self.servo.stress - cfg.stress) / cfg.stress
         self.improved(run, "seat_unbalanced_ratio", self.ratio)
-        if self.ratio < cfg.equilibrium_ratio and abs(self.servo.stress - cfg.stress) <= SEAT_TOLERANCE * cfg.stress:
+        self.improved(run, "seat_stress_gap", gap)
+        if self.ratio < cfg.equilibrium_ratio and gap <= SEAT_TOLERANCE:
             self.phase = DONE
 
     def _loop(self, run: Run) -> None:
