@@ -299,7 +299,13 @@ def escaped(run: Run) -> str | None:
     count = int(out.sum())
     if count:
         first = int(np.flatnonzero(out)[0])
-        return f"{count} balls left the specimen (first: ball {first} at {np.round(x[first] * 1e3, 3).tolist()} mm)"
+        text = f"{count} balls left the specimen (first: ball {first} at {np.round(x[first] * 1e3, 3).tolist()} mm)"
+        stack_top = rings.count * rings.height
+        if x[first, 2] > stack_top:
+            text += (f", above the ring stack (its top at {stack_top * 1e3:.2f} mm): the packing grew taller than "
+                     f"the stack; raise specimen.ring_cover (now {run.config.specimen.ring_cover:g} x the mould "
+                     f"height)")
+        return text
     return None
 
 

@@ -119,6 +119,7 @@ def test_rings_stay_in_band_and_do_not_drift_without_shear(small_run):
     # Rings never touch: only balls own contact rows, so no pebble-pebble pair exists.
     slots = run.sim.state.slots
     assert slots.count.shape[0] == run.sim.model.ball_count
+    assert (slots.owner.to_numpy()[: slots.used()] < run.sim.model.ball_count).all()
 
 
 def test_no_particle_leaves_the_specimen(small_run):
@@ -333,3 +334,23 @@ def test_specimen_runs_are_bitwise_repeatable():
     assert first.keys() == second.keys()
     for name in first:
         assert first[name].tobytes() == second[name].tobytes(), name
+
+
+def test_a_ball_out_over_the_ring_stack_names_the_ring_cover():
+    """A packing taller than the ring stack leaks over its top: the failure says so and names the key
+    to raise; a ball out through the ring face below the top gets no such hint."""
+    cfg = config.load_text(scenes.tiny_specimen_toml())
+    sim, spec = specimen.build_specimen(cfg)
+    run = stages.Run(sim=sim, sinks=[], stage_names=("generate",), config=cfg, specimen=spec)
+    assert stages.escaped(run) is None
+    rings = spec.rings
+    top = rings.count * rings.height
+    x = sim.state.position.to_numpy()
+    r = float(sim.state.radii()[0])
+    for z, hint in ((top + 2 * r, True), (0.5 * top, False)):
+        moved = x.copy()
+        moved[0] = (rings.inner_radius + 3 * r, 0.0, z)
+        sim.state.position.from_numpy(moved)
+        text = stages.escaped(run)
+        assert text.startswith("1 balls left the specimen (first: ball 0")
+        assert ("specimen.ring_cover" in text) == hint, text
