@@ -416,6 +416,10 @@ EXPAND, LOOP, DONE, SEAT = 0, 1, 2, 3
 # them holds below its target by the creep rate over its gain (seen: 12-15 % below, steadily,
 # for 60,000 steps at an unbalanced ratio under 0.01, in tests/test_grips.py's glued specimen).
 SEAT_TOLERANCE = 0.25
+# While seating, a top cap still coming down by this fraction of the smallest ball radius within
+# the stall window is progress: released onto its grips it must travel both grip layers' thickness
+# (mm) through a packing that flows between the grips, at the servo's pace under a small load.
+SEAT_DESCENT = 0.1
 
 
 class GenerateStage(Stage):
@@ -423,7 +427,7 @@ class GenerateStage(Stage):
     relax overlaps; optionally the friction loop to `target_porosity`; Table 1 restored at the end."""
 
     PROGRESS = ("factor", "working_params", "prep_params", "servo", "done_increments", "last_increment", "overlap",
-                "phase", "friction_step", "loop_start", "porosity", "ratio")
+                "phase", "friction_step", "loop_start", "porosity", "ratio", "seat_lowest")
 
     def setup(self, run: Run) -> None:
         super().setup(run)
@@ -448,6 +452,7 @@ class GenerateStage(Stage):
         self.loop_start = 0
         self.porosity = math.nan
         self.ratio = math.inf
+        self.seat_lowest = math.inf  # the top cap's lowest height while seating [m]
         self.failure: str | None = None
 
     def load_progress(self, run: Run, progress: dict) -> None:
@@ -514,6 +519,9 @@ class GenerateStage(Stage):
         gap = abs(self.servo.stress - cfg.stress) / cfg.stress
         self.improved(run, "seat_unbalanced_ratio", self.ratio)
         self.improved(run, "seat_stress_gap", gap)
+        if self.servo.height < self.seat_lowest - SEAT_DESCENT * float(run.specimen.target_radius.min()):
+            self.seat_lowest = self.servo.height
+            self.last_improvement = run.sim.state.step
         if self.ratio < cfg.equilibrium_ratio and gap <= SEAT_TOLERANCE:
             self.phase = DONE
 
@@ -582,7 +590,8 @@ class GenerateStage(Stage):
         text = (f"expansion {self.done_increments}/{self.config.increments}, max overlap {self.overlap:.3g}, "
                 f"top cap {self.servo.stress / 1e3:.1f} kPa (servo target {self.config.stress / 1e3:.1f} kPa)")
         if self.phase == SEAT:
-            text += f", seating the caps' grips (unbalanced ratio {self.ratio:.3g})"
+            text += (f", seating the caps' grips (unbalanced ratio {self.ratio:.3g}, height "
+                     f"{self.servo.height * 1e3:.2f} mm)")
         elif self.phase != EXPAND and self.config.target_porosity:
             text += (f", friction step {self.friction_step} (ball-ball {self.prep_params[BALL_BALL, laws.FRIC]:.3g}), "
                      f"unbalanced ratio {self.ratio:.3g}, porosity {self.porosity:.4f} "
