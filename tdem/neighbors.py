@@ -112,20 +112,15 @@ class ContactSlots:
             return slots
         count = arrays["slots_count"].astype(np.int32)
         listed = count[:, None] > np.arange(arrays["slots_partner"].shape[1])
-        converted = {f"slots_{name}": arrays[f"slots_{name}"][listed]
-                     for name in ("partner", "shear", "roll", "active")}
-        converted["slots_start"] = np.concatenate([[0], np.cumsum(count)]).astype(np.int32)
-        converted["slots_count"] = count
         slots = cls(len(count), max(int(count.sum()), 1))
-        slots.load_arrays({k: _padded(v, slots.capacity) if k not in ("slots_start", "slots_count") else v
-                           for k, v in converted.items()})
+        converted = {"slots_start": np.concatenate([[0], np.cumsum(count)]).astype(np.int32), "slots_count": count}
+        for name in ("partner", "shear", "roll", "active"):
+            rows = arrays[f"slots_{name}"][listed]
+            flat = np.zeros((slots.capacity,) + rows.shape[1:], rows.dtype)
+            flat[: len(rows)] = rows
+            converted[f"slots_{name}"] = flat
+        slots.load_arrays(converted)
         return slots
-
-
-def _padded(values: np.ndarray, length: int) -> np.ndarray:
-    out = np.zeros((length,) + values.shape[1:], values.dtype)
-    out[: len(values)] = values
-    return out
 
 
 class HistoryStash:
