@@ -21,7 +21,7 @@ import taichi as ti
 from . import boundaries, contacts, integrate, neighbors
 from .launch import launcher, read, read_vector
 from .config import Config
-from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, I3, MASS, RADIUS, V1, V2, V3, W, X
+from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, MASS, RADIUS, V1, V2, V3, W, X
 from .storage import V as VEL
 from .model import Model, build_model
 from .state import Control, State
