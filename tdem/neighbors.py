@@ -223,6 +223,21 @@ def cell_coords(x: vec3, origin: vec3, cell_size: ti.f64, dims: ivec3) -> ivec3:
     return ti.math.clamp(cell, 0, dims - 1)
 
 
+@ti.func
+def cell_index(cell: ivec3, dims: ivec3) -> ti.i32:
+    return (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+
+
+@ti.func
+def neighbour_cell(home: ivec3, offset: ivec3, dims: ivec3) -> ti.i32:
+    """Flat index of the cell at ``offset`` from ``home``; -1 outside the grid."""
+    cell = home + offset
+    flat = -1
+    if (cell >= 0).all() and (cell < dims).all():
+        flat = cell_index(cell, dims)
+    return flat
+
+
 @ti.kernel
 def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: vec3, cell_size: ti.f64,
                   dims: ivec3, cell_of: I1, cell_start: I1, cell_fill: I1, block_offset: I1, cell_particles: I1):
@@ -231,8 +246,7 @@ def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: ve
         cell_start[c] = 0
         cell_fill[c] = 0
     for i in range(particle_count):
-        cell = cell_coords(pv[X, i], origin, cell_size, dims)
-        flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+        flat = cell_index(cell_coords(pv[X, i], origin, cell_size, dims), dims)
         cell_of[i] = flat
         ti.atomic_add(cell_start[flat], 1)
     exclusive_scan(cell_start, cell_count, block_offset)
@@ -261,9 +275,8 @@ def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, c
         home = cell_coords(xi, origin, cell_size, dims)
         n = 0
         for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
-            cell = home + ivec3(dx, dy, dz)
-            if (cell >= 0).all() and (cell < dims).all():
-                flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+            flat = neighbour_cell(home, ivec3(dx, dy, dz), dims)
+            if flat >= 0:
                 for s in range(cell_start[flat], cell_start[flat + 1]):
                     q = cell_particles[s]
                     cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + COUNT_MARGIN)
@@ -295,9 +308,8 @@ def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, ce
         room = start[i + 1] - base
         n = 0
         for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
-            cell = home + ivec3(dx, dy, dz)
-            if (cell >= 0).all() and (cell < dims).all():
-                flat = (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
+            flat = neighbour_cell(home, ivec3(dx, dy, dz), dims)
+            if flat >= 0:
                 for s in range(cell_start[flat], cell_start[flat + 1]):
                     q = cell_particles[s]
                     cutoff = ri + ps[RADIUS, q] + skin
