@@ -22,15 +22,21 @@ import signal as _signal
 import sys as _sys
 
 
-def _quiet_exit(signum, frame):  # a signal before main() runs: nothing written yet, no traceback
-    raise SystemExit(128 + signum)
+_EARLY_SIGNALS: list[int] = []
+
+
+def _note_early_signal(signum, frame):
+    """A signal before main() runs: noted, and answered when main() starts (nothing written yet). Not
+    raised here: raised inside a library's import it can be swallowed by the library's own
+    ``except`` (the run then went on as if never stopped) or turn into another error."""
+    _EARLY_SIGNALS.append(signum)
 
 
 if __name__ == "__main__" or _sys.argv[0].rsplit("/", 1)[-1] == "tdem":  # the command, not a library import
     for _s in (_signal.SIGINT, _signal.SIGTERM, _signal.SIGHUP):
-        _signal.signal(_s, _quiet_exit)
+        _signal.signal(_s, _note_early_signal)
 
-import argparse  # noqa: E402 - after the handlers, so a Ctrl-C during imports is clean
+import argparse  # noqa: E402 - after the handlers, so a Ctrl-C during imports is noted
 import math  # noqa: E402
 import os  # noqa: E402
 import sys  # noqa: E402
@@ -184,6 +190,11 @@ def _add_study_parsers(sub) -> None:
 def main(argv: list[str] | None = None) -> int:
     """The ``tdem`` command; returns its exit code and never lets a traceback reach the screen."""
     interrupts = Interrupts().install()
+    if _EARLY_SIGNALS:
+        name = _signal.Signals(_EARLY_SIGNALS[0]).name
+        print(f"\ntdem: {name} received during start-up; nothing was written", file=sys.stderr)
+        interrupts.restore()
+        return 128 + _EARLY_SIGNALS[0]
     context: dict = {"lock": None, "dir": None}
     # Only the text warnings print to stderr is changed: a caller that records warnings
     # (pytest.warns, catch_warnings(record=True)) still gets the warning objects.
