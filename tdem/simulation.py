@@ -44,7 +44,7 @@ def _step_kernel(law_key: str, ring_kind: int):
                     dt: ti.f64):
         """One time step of the whole model: contacts, gather and integration, boundary motion.
 
-        Stepping is launched through Simulation.launch_step (or StepGraph), which unpacks model, state
+        Stepping is launched through Simulation.launch_step (or StepGraphs), which unpacks model, state
         and control.
         """
         for i in range(ball_count):
