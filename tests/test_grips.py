@@ -188,7 +188,8 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
 @pytest.mark.slow
 def test_a_glued_run_stopped_while_generating_resumes_bit_for_bit():
     """The plane held in front of the grips (the control's grip_shift) and the grips' loads are in the
-    checkpoint: stopped mid-generation and resumed, the run ends where it would have."""
+    checkpoint: stopped mid-expansion and resumed, the run is bit for bit where the unbroken one is
+    a while after the planes were released onto the grips (seating them is not needed for that)."""
     from test_preparation import StopAt
 
     from tdem import runner
@@ -201,28 +202,41 @@ def test_a_glued_run_stopped_while_generating_resumes_bit_for_bit():
         stage_list = stages.build_stages(cfg)
         return stages.Run(sim=sim, sinks=[], stage_names=("generate",), config=cfg, specimen=spec), stage_list
 
-    class Expanding(stages.Monitor):
-        last = 0
+    class SeatingFor(stages.Monitor):
+        """Stops the run `steps` into seating (the first poll past it); `expanded` is the last poll's
+        step while expanding."""
+
+        def __init__(self, steps=None, at=None):
+            self.steps, self.at, self.expanded = steps, at, 0
 
         def poll(self, run):
+            step = run.sim.state.step
             if run.stages[0].phase == stages.EXPAND:
-                self.last = run.sim.state.step
+                self.expanded = step
+            elif self.at is None:
+                self.at = step + self.steps
+            if self.at is not None and step >= self.at:
+                raise KeyboardInterrupt
 
     reference, stage_list = build()
-    expanding = Expanding()
-    stages.run_stages(reference, stage_list, monitor=expanding)
-    assert stage_list[0].phase == stages.DONE
-    stop = StopAt(expanding.last // 2)
+    seating = SeatingFor(steps=3000)
+    with pytest.raises(KeyboardInterrupt):
+        stages.run_stages(reference, stage_list, monitor=seating)
+    assert stage_list[0].phase == stages.SEAT
+    stop = StopAt(seating.expanded // 2)
     stopped, stage_list = build()
     with pytest.raises(KeyboardInterrupt):
         stages.run_stages(stopped, stage_list, monitor=stop)
     arrays, meta = stop.saved
     assert np.abs(arrays["sim/control_grip_shift"]).max() > 0  # stopped with the planes held in front
     run, stage_list = build()
-    stages.run_stages(run, stage_list, resume=runner.restore_run(run, arrays, meta))
+    with pytest.raises(KeyboardInterrupt):
+        stages.run_stages(run, stage_list, resume=runner.restore_run(run, arrays, meta),
+                          monitor=SeatingFor(at=seating.at))
+    assert run.sim.state.step == reference.sim.state.step
     a, b = run.sim.export_arrays(), reference.sim.export_arrays()
     listed = scenes.listed_slots(a)
     slot_names = ("slots_partner", "slots_shear", "slots_roll", "slots_active")
     assert [k for k in slot_names if a[k][listed].tobytes() != b[k][listed].tobytes()] == []
     assert [k for k in a if k not in slot_names and a[k].tobytes() != b[k].tobytes()] == []
-    assert not a["control_grip_shift"].any()  # released at the end of generation
+    assert not a["control_grip_shift"].any()  # released when the packing was made

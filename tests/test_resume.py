@@ -23,7 +23,8 @@ from scenes import series
 import scenes
 from tdem import cli, rundir, runner
 
-pytestmark = pytest.mark.slow
+# Its module fixture is computed once per test worker: keep the module on one (pytest-xdist --dist loadgroup).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("resume")]
 
 def tiny_toml(strain_rate=5.0):
     return scenes.tiny_specimen_toml(scenes.TINY_CONSOLIDATE,

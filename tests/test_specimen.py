@@ -13,6 +13,9 @@ import scenes
 from tdem import config, grading, layers, observe, specimen, stages
 from tdem.specimen import CAP_BOTTOM, CAP_TOP
 
+# Its module fixture is computed once per test worker: keep the module on one (pytest-xdist --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("specimen")
+
 SMALL_STAGES = (scenes.generate_stage(), scenes.settle_stage(),
                 scenes.consolidate_stage(stress=200.0e3, hold_steps=1000),
                 scenes.shear_stage(strain_rate=2.0, target_strain=0.02))

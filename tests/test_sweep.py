@@ -29,6 +29,9 @@ import scenes
 from tdem import calibrate, cli, config, sweep
 from tdem.rundir import BadInput
 
+# Its module fixture is computed once per test worker: keep the module on one (pytest-xdist --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("sweep")
+
 FRIC = "contact.ball_ball.fric"
 
 

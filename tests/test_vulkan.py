@@ -26,7 +26,8 @@ import pytest
 import scenes
 from test_determinism import box_scene_toml
 
-pytestmark = pytest.mark.slow
+# Its module fixture is computed once per test worker: keep the module on one (pytest-xdist --dist loadgroup).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("vulkan")]
 RTOL = 1e-9
 
 PROBE = "import taichi as ti; ti.init(arch=ti.vulkan, log_level=ti.ERROR); print(ti.lang.impl.current_cfg().arch)"
