@@ -45,6 +45,17 @@ class GripGeometry:
         return len(self.radius)
 
     @property
+    def held_while_expanding(self) -> bool:
+        """Whether the generate stage holds each cap's plane in front of these grips while the balls
+        grow (then releases it and seats the grips). Glued balls leave pockets between them, where a
+        ball that grows is wedged against the grips and the plane (on tests/test_grips.py's specimen,
+        grown among them: stalled at max overlap / radius 0.096, against 0.03 asked). A ridge's
+        valleys are open above, so balls grow among ridges as on the apparatus, where the sand is
+        placed onto the ridged cap (same specimen: done in 5,850 steps, overlap 0.029, against 50,200
+        steps held and seated)."""
+        return self.kind == "glued"
+
+    @property
     def solid_volume(self) -> float:
         """Volume the grips take from the mould [m^3]: glued balls do not overlap; a ridge's pebbles
         overlap by half along it, a tube of the pebble radius (pi r^2 per unit length, one pebble

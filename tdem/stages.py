@@ -387,18 +387,25 @@ def specimen_porosity(run: Run, region: str) -> float:
                                        layers=1, contact_point=snap.contact_point, contact_overlap_volume=lens)[0])
 
 
+def seats_grips(sim: Simulation) -> bool:
+    """Whether the generate stage holds the planes in front of the caps' grips while expanding and
+    seats the grips once the packing is made (glued caps; tdem.grips.GripGeometry.held_while_expanding)."""
+    return sim.model.grips is not None and sim.model.grips.held_while_expanding
+
+
 def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
-    """Move each gripped cap's plane ``thickness`` into the specimen, in front of its glued balls or
-    ridges (hold), or back to its face (release), the grips staying where they are.
+    """Move each gripped cap's plane ``thickness`` into the specimen, in front of its glued balls
+    (hold), or back to its face (release), the grips staying where they are; nothing for grips that
+    are not held while expanding (ridges: tdem.grips.GripGeometry.held_while_expanding).
 
     While expanding, a ball that slipped between grips would grow there and be wedged, overlapped,
     against immovable grips and the plane; with the plane in front the balls grow clear of them.
     Released once the packing is made, the generate stage's servo then seats the grips in the
     specimen (tdem.boundaries.CapGrips, grip_shift).
     """
-    grips = sim.model.grips
-    if grips is None:
+    if not seats_grips(sim):
         return
+    grips = sim.model.grips
     points = sim.state.facet_point.to_numpy()
     for facet, thickness in enumerate(grips.thickness):
         if thickness > 0.0:
@@ -409,7 +416,7 @@ def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
 
 
 # Generate stage phases: expanding (increments, then relaxing overlaps), the friction loop, seating
-# the caps' grips (only with glued or ridged caps), done.
+# the caps' grips (only with grips held while expanding: glued caps), done.
 EXPAND, LOOP, DONE, SEAT = 0, 1, 2, 3
 # Seating ends when the top cap's stress is back within this fraction of the stage's servo stress.
 # Not tighter: the proportional servo pressing the grips into a packing that still creeps under
@@ -442,7 +449,7 @@ class GenerateStage(Stage):
         # The top cap holds a small stress instead of a fixed mould height, so
         # the locked-in overlaps of a jammed expansion can relax.
         self.servo = Servo(run.config.servo)
-        self.gripped = run.sim.model.grips is not None
+        self.seats = seats_grips(run.sim)
         hold_planes_before_grips(run.sim, hold=True)
         self.done_increments = 0
         self.last_increment = run.sim.state.step
@@ -457,6 +464,7 @@ class GenerateStage(Stage):
 
     def load_progress(self, run: Run, progress: dict) -> None:
         super().load_progress(run, progress)
+        self.seats = seats_grips(run.sim)
         self.phase, self.friction_step, self.loop_start = int(self.phase), int(self.friction_step), \
             int(self.loop_start)
         self.failure = None
@@ -497,8 +505,9 @@ class GenerateStage(Stage):
                 self._packed(run)
 
     def _packed(self, run: Run) -> None:
-        """The packing is made: done, or (gripped caps) release the planes onto the grips and seat them."""
-        if run.sim.model.grips is None:
+        """The packing is made: done, or (grips held while expanding) release the planes onto the grips
+        and seat them."""
+        if not seats_grips(run.sim):
             self.phase = DONE
             return
         hold_planes_before_grips(run.sim, hold=False)
@@ -581,8 +590,8 @@ class GenerateStage(Stage):
             text += (f", then at a porosity within {cfg.porosity_tolerance:g} of {cfg.target_porosity:g} in the "
                      f"{cfg.porosity_region} (friction steps of x{cfg.friction_step_factor:g}, at most "
                      f"{cfg.friction_steps})")
-        if getattr(self, "gripped", False):
-            text += (f"; then (gripped caps) until the top cap is back within {SEAT_TOLERANCE:.0%} of "
+        if getattr(self, "seats", False):
+            text += (f"; then (glued caps) until the top cap is back within {SEAT_TOLERANCE:.0%} of "
                      f"{cfg.stress / 1e3:g} kPa on its grips at an unbalanced ratio below {cfg.equilibrium_ratio:g}")
         return text
 

@@ -80,18 +80,24 @@ class GripLog:
     def __init__(self):
         self.error = 0.0
         self.caps = []
+        self.records_in_seating = 0
 
     def record(self, run, stage_index):
         m = run.sim.model
         position = run.sim.state.position.to_numpy()[m.grip_start:m.grip_start + m.grip_count]
         caps = run.sim.state.facet_point.to_numpy()
-        # While generating, the plane stands in front of the grips (the control's grip_shift).
+        # While generating, a glued cap's plane stands in front of its grips (the control's grip_shift);
+        # ridges grow among the balls, the planes at the faces throughout.
         shift = run.sim.control.grip_shift
-        if run.stage_names[stage_index] == "generate" and run.stages[0].phase == stages.EXPAND \
+        if not m.grips.held_while_expanding:
+            assert not shift.any()
+        elif run.stage_names[stage_index] == "generate" and run.stages[0].phase == stages.EXPAND \
                 and run.sim.state.step > 0:
             np.testing.assert_allclose(shift[:2, 2], [-m.grips.thickness[0], m.grips.thickness[1]], rtol=1e-12)
         elif run.stage_names[stage_index] != "generate":
             assert not shift.any()  # released once the packing was made, before the grips were seated
+        if run.stage_names[stage_index] == "generate" and run.stages[0].phase == stages.SEAT:
+            self.records_in_seating += 1
         expected = caps[m.grips.cap] + shift[m.grips.cap] + m.grips.offset
         self.error = max(self.error, float(np.abs(position - expected).max()))
         self.caps.append(caps[:2].copy())
@@ -121,11 +127,14 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
                 generated["cap_stress"] = stages.cap_state(run)[0]
 
     stages.run_stages(run, stage_list, monitor=AfterGenerate())
-    # Holding the plane in front and releasing it never moved the bottom grips (that cap stands still
-    # in generation; the top's rode its servo).
+    assert m.grips.held_while_expanding == (kind == "glued")
+    assert log.records_in_seating > 0 if kind == "glued" else log.records_in_seating == 0
+    # Generation never moved the bottom grips (that cap stands still in generation; the top's rode
+    # its servo), whether a plane was held in front of them and released (glued) or not (ridges).
     bottom = m.grips.cap == CAP_BOTTOM
     np.testing.assert_allclose(generated["grips"][bottom], start[bottom], rtol=0, atol=1e-17)
-    # Generation ends with the top cap seated on its grips at the stage's servo stress.
+    # Generation ends with the top cap on its grips at the stage's servo stress (seated, or grown among
+    # the balls).
     assert abs(generated["cap_stress"] - cfg.stages[0].stress) <= stages.SEAT_TOLERANCE * cfg.stages[0].stress
     # The caps moved (the top up and down on its servo, the bottom along x in shear) ...
     caps = np.array(log.caps)
