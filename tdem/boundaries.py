@@ -388,7 +388,8 @@ class CapGrips:
     velocity (plus the control's grip_shift of the cap: while the generate stage holds a
     cap's plane in front of its grips, so that no ball is caught between grips as it grows,
     the plane sits `thickness` into the specimen and the shift keeps the grips where they
-    will be). ``load`` (F, 2) vec3: [0] the force of the balls on each facet's
+    will be). ``load`` (F, 2) vec3, summed by `grip_loads` when the servo or a record
+    reads it: [0] the force of the balls on each facet's
     grips [N] (summed through the reverse list, deterministic), [1] x: the
     summed r_min^2 / (r1 + r2) of its active grip contacts [m] (pi E times it
     is their normal stiffness, for the servo), y: how many there are. A model
@@ -405,9 +406,10 @@ class CapGrips:
 
     @staticmethod
     @ti.func
-    def advance(pv: V2, ps: F2, sv: V2, si: I2, rev: I2, fg: V2, facet_velocity: V1, grip_shift: V1,
-                grip_offset: V1, grip_cap: I1, load: V2, motion: F1, grip_start: ti.i32, grip_count: ti.i32,
-                facet_count: ti.i32):
+    def advance(pv: V2, fg: V2, facet_velocity: V1, grip_shift: V1, grip_offset: V1, grip_cap: I1, motion: F1,
+                grip_start: ti.i32, grip_count: ti.i32):
+        """Each grip to its cap's point plus its offset, with the cap's velocity. Their loads are not
+        needed to move them (the caps move as the stages say): `grip_loads` sums them when asked."""
         max_displacement_sq = 0.0
         max_speed_sq = 0.0
         for g in range(grip_count):
@@ -420,25 +422,33 @@ class CapGrips:
             ti.atomic_max(max_speed_sq, facet_velocity[f].norm_sqr())
         motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
         motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
-        for f in range(facet_count):  # a few facets: one thread each, its grips in index order
-            force = vec3(0.0)
-            stiffness = 0.0
-            contacts = 0.0
-            for g in range(grip_count):
-                if grip_cap[g] == f:
-                    q = grip_start + g
-                    rq = ps[RADIUS, q]
-                    for k in range(rev[q, 0]):
-                        slot = rev[q, 1 + k]
-                        i = si[slot, SLOT_OWNER]
-                        force += sv[slot, SLOT_FORCE]
-                        if si[slot, SLOT_ACTIVE] == 1:
-                            ri = ps[RADIUS, i]
-                            r_min = ti.min(ri, rq)
-                            stiffness += r_min * r_min / (ri + rq)
-                            contacts += 1.0
-            load[f, 0] = force
-            load[f, 1] = vec3(stiffness, contacts, 0.0)
+
+
+@ti.kernel
+def grip_loads(ps: F2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: V2, grip_start: ti.i32, grip_count: ti.i32,
+               facet_count: ti.i32):
+    """CapGrips.load from the last step's slot loads (launched by the servo's and the records' reads,
+    not by every step): the force of the balls on each facet's grips and the stiffness measure of
+    their active contacts."""
+    for f in range(facet_count):  # a few facets: one thread each, its grips in index order
+        force = vec3(0.0)
+        stiffness = 0.0
+        contacts = 0.0
+        for g in range(grip_count):
+            if grip_cap[g] == f:
+                q = grip_start + g
+                rq = ps[RADIUS, q]
+                for k in range(rev[q, 0]):
+                    slot = rev[q, 1 + k]
+                    i = si[slot, SLOT_OWNER]
+                    force += sv[slot, SLOT_FORCE]
+                    if si[slot, SLOT_ACTIVE] == 1:
+                        ri = ps[RADIUS, i]
+                        r_min = ti.min(ri, rq)
+                        stiffness += r_min * r_min / (ri + rq)
+                        contacts += 1.0
+        load[f, 0] = force
+        load[f, 1] = vec3(stiffness, contacts, 0.0)
 
 
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,

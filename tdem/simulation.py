@@ -37,7 +37,7 @@ def _step_kernel(law_key: str, ring_kind: int):
     @ti.kernel
     def step_kernel(pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2,
                     si: I2, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
-                    pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1, grip_load: V2,
+                    pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1,
                     params: F2,
                     control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
                     grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
@@ -69,8 +69,8 @@ def _step_kernel(law_key: str, ring_kind: int):
         # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
         integrate.gather_and_integrate(pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
         boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
-        boundaries.CapGrips.advance(pv, ps, sv, si, rev, fg, facet_velocity, grip_shift, grip_offset, grip_cap,
-                                    grip_load, motion, grip_start, grip_count, facet_count)
+        boundaries.CapGrips.advance(pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
+                                    grip_count)
         if ti.static(ring_kind == boundaries.PebbleRings.kind):
             boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
                                            pebbles_per_ring, control, alpha, dt)
@@ -187,7 +187,7 @@ class Simulation:
         ring_count, per_ring, height, inner = self._ring_scalars
         return (s.pv, s.ps, s.motion, slots.start, slots.count, slots.sv, slots.si, s.reverse.rev,
                 planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
-                m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap, s.grips.load,
+                m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap,
                 c.params, c.values,
                 m.ball_count, m.facet_count, ring_count, per_ring, m.grip_start, m.grip_count, height, inner,
                 m.local_damping, m.dt)
@@ -228,8 +228,15 @@ class Simulation:
         boundaries.plane_loads(planes.fv, self.model.ball_count, f, planes.block_load, planes.load)
         load = planes.load.to_numpy()[:f]
         if self.model.grip_count:
-            load = load + self.state.grips.load.to_numpy()[:f, 0]
+            load = load + self._grip_loads()[:f, 0]
         return load
+
+    def _grip_loads(self) -> np.ndarray:
+        """(F, 2, 3) CapGrips.load, summed now from the last step's slot loads (see boundaries.grip_loads)."""
+        s, m = self.state, self.model
+        launcher(boundaries.grip_loads)(s.ps, s.slots.sv, s.slots.si, s.reverse.rev, m.grip_cap, s.grips.load,
+                                        m.grip_start, m.grip_count, m.facet_count)
+        return s.grips.load.to_numpy()
 
     def facet_point(self, index: int) -> np.ndarray:
         """(3,) current point of facet ``index`` [m] (one element read, no kernel launch)."""
@@ -243,7 +250,7 @@ class Simulation:
                                        other_cap, emod, planes.block_load, self._servo_out)
         load, stiffness, height = (read(self._servo_out, k) for k in range(3))
         if self.model.grip_count:  # the cap's glued balls or ridges carry part of its load
-            grip_force, (geometric, _, _) = self.state.grips.load.to_numpy()[cap]
+            grip_force, (geometric, _, _) = self._grip_loads()[cap]
             load += grip_force[2]  # the force on the grips is the force on the cap
             stiffness += math.pi * emod * geometric
         return float(load), float(stiffness), float(height)
