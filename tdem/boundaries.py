@@ -20,7 +20,9 @@ the balls; the pebbles then follow the ring rigidly.
 Servo (README Formulas 7): the top cap moves with
 v = G (sigma_target - sigma), G = alpha A / (K N dt), K the summed normal
 stiffness of its contacts and N the steps between updates (the cap keeps the
-velocity that long, so the gain is divided by N to keep alpha's meaning).
+velocity that long, so the gain is divided by N to keep alpha's meaning);
+with servo.integral_time T_i > 0 the error gains the integral term
+(1 / T_i) * integral of (sigma_target - sigma) dt.
 """
 
 import math
@@ -452,13 +454,40 @@ def grip_loads(ps: F2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: V2, grip_sta
 
 
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,
-                   interval_steps: int, dt: float, max_velocity: float) -> float:
-    """Top-cap z velocity [m/s] (negative moves down, loading the specimen)."""
+                   interval_steps: int, dt: float, max_velocity: float, integral: float = 0.0,
+                   integral_time: float = 0.0) -> float:
+    """Top-cap z velocity [m/s] (negative moves down, loading the specimen).
+
+    ``integral`` is the time integral of the stress error (target - stress) [Pa s]; with
+    ``integral_time`` T_i > 0 it adds integral / T_i to the error the gain acts on.
+    """
     if stiffness <= 0.0:
         return -max_velocity if target_stress > stress else max_velocity
     g = gain * area / (stiffness * interval_steps * dt)
-    v = -g * (target_stress - stress)
+    error = target_stress - stress
+    if integral_time > 0.0:
+        error += integral / integral_time
+    v = -g * error
     return float(max(-max_velocity, min(max_velocity, v)))
+
+
+def servo_update(cfg, target_stress: float, stress: float, area: float, stiffness: float, integral: float,
+                 dt: float) -> tuple[float, float]:
+    """One servo update (a ServoConfig ``cfg``): the top cap's new z velocity [m/s] and the error
+    integral carried to the next update [Pa s]."""
+
+    def velocity(total: float) -> float:
+        return servo_velocity(target_stress, stress, area, stiffness, gain=cfg.gain, interval_steps=cfg.every,
+                              dt=dt, max_velocity=cfg.max_velocity, integral=total,
+                              integral_time=cfg.integral_time)
+
+    if cfg.integral_time > 0.0 and stiffness > 0.0:
+        # The error holds for the next `every` steps. Summed only while the velocity limit does
+        # not bind (conditional integration): a cap held at its limit winds up no sum.
+        trial = integral + (target_stress - stress) * cfg.every * dt
+        if abs(velocity(trial)) < cfg.max_velocity:
+            integral = trial
+    return velocity(integral), integral
 
 
 def boundaries_for(model, facet_points: np.ndarray) -> tuple:

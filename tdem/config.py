@@ -279,11 +279,15 @@ class CapConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class ServoConfig:
-    """Top-cap servo (PFC wall servo: v = G (sigma_target - sigma), G = gain A / (K dt))."""
+    """Top-cap servo (PFC wall servo: v = G (sigma_target - sigma), G = gain A / (K dt)), with an optional
+    integral action that removes the steady lag of a cap following a specimen that contracts or dilates."""
 
     gain: float = _f(0.5, gt=0.0, max=1.0, doc="relaxation factor alpha [-]")
     max_velocity: float = _f(0.05, gt=0.0, doc="[m/s]")
     every: int = _f(10, gt=0, doc="steps between servo updates")
+    integral_time: float = _f(0.0, min=0.0, doc="integral action's time T_i: v = G (e + (1 / T_i) * integral of "
+                                                "e dt), e = sigma_target - sigma, summed over each stage; 0 = "
+                                                "proportional only [s]")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -96,13 +96,14 @@ class Stage:
         self.last_improvement = run.sim.state.step
 
     def save_progress(self) -> dict:
-        """The stage's progress as plain values (numbers, None, numpy arrays; a servo as two numbers)."""
+        """The stage's progress as plain values (numbers, None, numpy arrays; a servo as three numbers)."""
         out = {"_start": self._start, "last_improvement": self.last_improvement}
         out.update({f"best.{k}": v for k, v in self.best.items()})
         for name in self.PROGRESS:
             value = getattr(self, name)
             if isinstance(value, Servo):
                 out[f"{name}.stress"], out[f"{name}.height"] = value.stress, value.height
+                out[f"{name}.integral"] = value.integral
             else:
                 out[name] = value
         return out
@@ -116,6 +117,7 @@ class Stage:
             if f"{name}.stress" in progress:
                 servo = Servo(run.config.servo)
                 servo.stress, servo.height = float(progress[f"{name}.stress"]), float(progress[f"{name}.height"])
+                servo.integral = float(progress.get(f"{name}.integral", 0.0))  # absent before integral action
                 setattr(self, name, servo)
             elif name in progress:
                 setattr(self, name, progress[name])
@@ -330,12 +332,12 @@ class Servo:
         self.config = config
         self.stress = 0.0
         self.height = 0.0
+        self.integral = 0.0  # time integral of the stress error since the stage began [Pa s]
 
     def update(self, run: Run, target: float) -> None:
         self.stress, self.height, stiffness = cap_state(run)
-        cfg = self.config
-        v = boundaries.servo_velocity(target, self.stress, run.specimen.area, stiffness, gain=cfg.gain,
-                                      interval_steps=cfg.every, dt=run.sim.model.dt, max_velocity=cfg.max_velocity)
+        v, self.integral = boundaries.servo_update(self.config, target, self.stress, run.specimen.area, stiffness,
+                                                   self.integral, run.sim.model.dt)
         run.sim.control.set_facet_velocity(CAP_TOP, np.array([0.0, 0.0, v]))
 
 

@@ -147,10 +147,10 @@ TINY_SETTLE = settle_stage(ratio=0.1, record_every=200)
 TINY_CONSOLIDATE = consolidate_stage(stress=50.0e3, hold_steps=300, tolerance=0.05, ratio=0.1, record_every=200)
 
 
-def tiny_specimen_toml(*later_stages: dict, sections: dict | None = None) -> str:
+def tiny_specimen_toml(*later_stages: dict, sections: dict | None = None, servo: dict | None = None) -> str:
     """The tiny specimen generated and settled, then ``later_stages`` (consolidate, shear, ...)."""
     return specimen_toml(TINY_GENERATE, TINY_SETTLE, *later_stages, diameter=0.020, mould_height=0.010,
-                         particle_count=300, sections=sections)
+                         particle_count=300, sections=sections, servo=servo)
 
 
 def sweep_specimen_toml(*, target_strain: float = 0.01, strain_rate: float = 10.0, seed: int = 3) -> str:

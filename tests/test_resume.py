@@ -27,9 +27,11 @@ from tdem import cli, rundir, runner
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("resume")]
 
 def tiny_toml(strain_rate=5.0):
+    # A PI servo (100 updates' integral time), so that its error integral is part of what resumes.
     return scenes.tiny_specimen_toml(scenes.TINY_CONSOLIDATE,
                                      scenes.shear_stage(strain_rate=strain_rate, target_strain=0.03, record_every=200),
-                                     sections={"output": {"checkpoint_every": 1000}})
+                                     sections={"output": {"checkpoint_every": 1000}},
+                                     servo={"integral_time": 2.0e-4})
 
 
 TINY = tiny_toml()
