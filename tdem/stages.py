@@ -509,7 +509,7 @@ class GenerateStage(Stage):
     def _packed(self, run: Run) -> None:
         """The packing is made: done, or (grips held while expanding) release the planes onto the grips
         and seat them."""
-        if not seats_grips(run.sim):
+        if not self.seats:
             self.phase = DONE
             return
         hold_planes_before_grips(run.sim, hold=False)
