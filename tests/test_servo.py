@@ -106,3 +106,34 @@ def test_integral_time_zero_is_the_proportional_servo_bit_for_bit():
         assert integral == 123.0  # untouched while off
         assert v == servo_velocity(TARGET, stress, AREA, CONTACT_STIFFNESS, gain=p.gain, interval_steps=p.every,
                                    dt=DT, max_velocity=p.max_velocity)
+
+
+@pytest.mark.slow
+def test_pi_servo_holds_the_stress_in_drained_shear_where_the_proportional_one_lags(tmp_path):
+    """The tiny specimen sheared drained at 5 /s (it contracts 1.8-3 % in 3 % of shear): over the last
+    half of the shear the proportional servo sits 2.3-3.7 % under its 50 kPa, the PI one (T_i = 100
+    updates) within 0.34 % of it."""
+    import h5py
+    import numpy as np
+
+    import scenes
+    from tdem import cli
+
+    target = 50.0e3
+    worst = {}
+    for integral_time in (0.0, 2.0e-4):
+        cfg = tmp_path / f"t{integral_time}.toml"
+        cfg.write_text(scenes.tiny_specimen_toml(
+            scenes.TINY_CONSOLIDATE, scenes.shear_stage(strain_rate=5.0, target_strain=0.03, record_every=200),
+            servo={"integral_time": integral_time}))
+        out = tmp_path / f"out{integral_time}"
+        assert cli.main(["run", str(cfg), "--out", str(out)]) == 0
+        with h5py.File(out / "results.h5", "r") as f:
+            s = f["series"]
+            shear = s["stage"][()] == 3
+            late = shear & (s["shear_strain"][()] >= 0.015)
+            assert late.sum() >= 10
+            assert s["volumetric_strain"][()][late].min() > 0.005  # contracting: the cap must follow it down
+            worst[integral_time] = np.abs(s["vertical_stress"][()][late] - target).max() / target
+    assert worst[0.0] > 0.02  # the standing lag c / G
+    assert worst[2.0e-4] < 0.005
