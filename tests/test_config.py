@@ -258,3 +258,13 @@ def test_cli_config_prints_the_effective_config(capsys):
     assert "fric = 0.1\n" in section and "rr_fric = 0.1\n" in section and "emod = 40000000.0" in section
     assert cli.main(["config", "--set", "contact.ball_pebble.fric=-1"]) == 2
     assert "contact.ball_pebble.fric" in capsys.readouterr().err
+
+
+def test_the_embedded_default_is_configs_quick_toml():
+    """`tdem run` with no config runs tdem/default.toml (package data); the README and configs/ call it
+    configs/quick.toml: one text."""
+    from pathlib import Path
+
+    from tdem import cli
+
+    assert cli.default_config_text() == (Path(__file__).parents[1] / "configs" / "quick.toml").read_text()
