@@ -485,8 +485,9 @@ def servo_update(cfg, target_stress: float, stress: float, area: float, stiffnes
         # The error holds for the next `every` steps. Summed only while the velocity limit does
         # not bind (conditional integration): a cap held at its limit winds up no sum.
         trial = integral + (target_stress - stress) * cfg.every * dt
-        if abs(velocity(trial)) < cfg.max_velocity:
-            integral = trial
+        v = velocity(trial)
+        if abs(v) < cfg.max_velocity:
+            return v, trial
     return velocity(integral), integral
 
 

@@ -7,8 +7,6 @@ action (servo.integral_time) removes.
 """
 
 import math
-from dataclasses import replace
-
 import pytest
 
 from tdem.boundaries import servo_update, servo_velocity
@@ -100,9 +98,9 @@ def test_no_contact_runs_the_cap_at_its_limit_and_sums_nothing():
 
 def test_integral_time_zero_is_the_proportional_servo_bit_for_bit():
     p = ServoConfig()
-    pi = replace(p, integral_time=0.0)
+    assert p.integral_time == 0.0
     for stress in (0.0, 150e3, 199.9e3, 250e3):
-        v, integral = servo_update(pi, TARGET, stress, AREA, CONTACT_STIFFNESS, 123.0, DT)
+        v, integral = servo_update(p, TARGET, stress, AREA, CONTACT_STIFFNESS, 123.0, DT)
         assert integral == 123.0  # untouched while off
         assert v == servo_velocity(TARGET, stress, AREA, CONTACT_STIFFNESS, gain=p.gain, interval_steps=p.every,
                                    dt=DT, max_velocity=p.max_velocity)
