@@ -597,6 +597,11 @@ def _from_source(config: Config, options: Options):
     if problems:
         raise ConfigError([f"--from {src} --stage {options.from_stage}: the config does not agree with the "
                            "specimen's run:"] + problems)
+    # The servo may differ (a servo study from one consolidated state is a fair use), but the
+    # stages already run used the source's: say so, key by key.
+    for difference in _diff("servo", _raw(source_config).get("servo"), _raw(config).get("servo")):
+        print(f"tdem: note (--from): {difference}; the stages up to {options.from_stage!r} ran with the "
+              "specimen's run's value, the rest runs with this one", file=sys.stderr)
     return arrays, meta
 
 

@@ -126,6 +126,24 @@ def test_from_refuses_a_config_that_does_not_agree_with_the_specimen(reference, 
     assert not runner.config_disagreements(runner.load_text(TINY), runner.load_text(tiny_toml(strain_rate=2.0)), 2)
 
 
+def test_from_with_another_servo_runs_and_names_each_servo_key_that_differs(reference, tmp_path, capsys):
+    # A servo study from one consolidated state: allowed, but the preparation ran with the
+    # source's servo, and the run says so for each key.
+    cfg, ref = reference
+    capsys.readouterr()
+    code = cli.main(["run", str(cfg), "--out", str(tmp_path / "n"), "--from", str(ref), "--stage", "consolidate",
+                     "--set", "servo.integral_time=0", "--set", "servo.gain=0.25",
+                     "--set", "stages.3.target_strain=0.002"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    notes = [line for line in err.splitlines() if line.startswith("tdem: note (--from)")]
+    assert len(notes) == 2 and "servo.gain: 0.25 here, 0.5" in notes[0] and "servo.integral_time: 0.0 here" in notes[1]
+    capsys.readouterr()
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "same"), "--from", str(ref), "--stage", "consolidate",
+                     "--set", "stages.3.target_strain=0.002"]) == 0
+    assert "note (--from)" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130), (signal.SIGHUP, 129)])
 def test_a_signal_in_shear_saves_and_the_resumed_run_is_byte_identical(reference, tmp_path, signum, code):
     out = tmp_path / "run"

@@ -50,6 +50,46 @@ steps = 1
 """ + "\n".join(facets)
 
 
+EXPANSION_INCREMENTS = 6  # radius expansion of the lattice in this many increments ...
+EXPANSION_STEPS = 300  # ... each followed by this many steps
+
+
+def build_bed(n: int, seed: int, settle: int):
+    """The bench's bed: n balls on a lattice in a box of six facets, expanded to porosity ~0.40 and
+    settled under gravity for ``settle`` steps. Returns (simulation, box side [m], compile seconds,
+    preparation seconds). Taichi must be initialised."""
+    from tdem import config, generate
+    from tdem.model import build_model
+    from tdem.simulation import make_simulation
+
+    rng = np.random.default_rng(seed)
+    radius = rng.uniform(0.9e-3, 1.6e-3, n)
+    porosity = 0.40
+    box = (generate.solid_volume(radius) / (1 - porosity)) ** (1 / 3)
+    domain = generate.Box((-box / 2, -box / 2, 0.0), (box / 2, box / 2, box))
+    # Balls are placed here, not listed: build the sections without the whole-run checks.
+    problems: list[str] = []
+    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box)), "", problems)
+    assert not problems, problems
+    scale = generate.initial_scale(radius, domain)
+    position = generate.place_on_lattice(radius, domain, scale, rng)
+    model = build_model(cfg, radius * scale, np.full(n, 2650.0))
+    sim = make_simulation(model, position, np.zeros_like(position), np.zeros_like(position),
+                          np.array([f.point for f in cfg.facets]), np.zeros((6, 3)), gravity=tuple(model.gravity))
+
+    t0 = time.perf_counter()
+    sim.step(1)
+    compile_s = time.perf_counter() - t0
+    # Radius expansion in a few increments with calm, then settle under gravity.
+    t0 = time.perf_counter()
+    for _ in range(EXPANSION_INCREMENTS):
+        sim.scale_ball_radii((1.0 / scale) ** (1.0 / EXPANSION_INCREMENTS))
+        sim.step(EXPANSION_STEPS)
+    sim.step(settle)
+    prep_s = time.perf_counter() - t0
+    return sim, box, compile_s, prep_s
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=14000, help="number of balls")
@@ -63,39 +103,12 @@ def main() -> None:
                         help="also print Taichi's kernel profiler table for the timed steps (device time per task)")
     args = parser.parse_args()
 
-    from tdem import config, generate, runtime
-    from tdem.model import build_model
-    from tdem.simulation import make_simulation
+    from tdem import runtime
 
     runtime.init(args.arch, threads=args.threads, profile=args.profile)
     import taichi as ti
 
-    rng = np.random.default_rng(args.seed)
-    radius = rng.uniform(0.9e-3, 1.6e-3, args.n)
-    porosity = 0.40
-    box = (generate.solid_volume(radius) / (1 - porosity)) ** (1 / 3)
-    domain = generate.Box((-box / 2, -box / 2, 0.0), (box / 2, box / 2, box))
-    # Balls are placed here, not listed: build the sections without the whole-run checks.
-    problems: list[str] = []
-    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box)), "", problems)
-    assert not problems, problems
-    scale = generate.initial_scale(radius, domain)
-    position = generate.place_on_lattice(radius, domain, scale, rng)
-    model = build_model(cfg, radius * scale, np.full(args.n, 2650.0))
-    sim = make_simulation(model, position, np.zeros_like(position), np.zeros_like(position),
-                          np.array([f.point for f in cfg.facets]), np.zeros((6, 3)), gravity=tuple(model.gravity))
-
-    t0 = time.perf_counter()
-    sim.step(1)
-    compile_s = time.perf_counter() - t0
-    # Radius expansion in a few increments with calm, then settle under gravity.
-    increments = 6
-    t0 = time.perf_counter()
-    for _ in range(increments):
-        sim.scale_ball_radii((1.0 / scale) ** (1.0 / increments))
-        sim.step(300)
-    sim.step(args.settle)
-    prep_s = time.perf_counter() - t0
+    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle)
 
     n = args.n
     contacts_pp = 2.0 * sim.contact_count() / n
