@@ -257,7 +257,7 @@ def trial_seed(seed: int, number: int) -> int:
 
 def _check_space(text: str, sets: list[str], ranges: list[Range], lab, lab_path: str) -> object:
     """Each range's ends load as a config; the shear stage reaches the lab's largest strain at both ends."""
-    from .config import ShearStage
+    from .config import ShearStageConfig
 
     configs = []
     problems = []
@@ -272,7 +272,7 @@ def _check_space(text: str, sets: list[str], ranges: list[Range], lab, lab_path:
         raise ConfigError(list(dict.fromkeys(problems)))
     base = load_text(text, tuple(sets))
     for config in [base] + configs:
-        shears = [(i, s) for i, s in enumerate(config.stages) if isinstance(s, ShearStage)]
+        shears = [(i, s) for i, s in enumerate(config.stages) if isinstance(s, ShearStageConfig)]
         if not shears:
             raise ConfigError(["stages: calibrate fits a shear curve; the config has no shear stage"])
         i, shear = shears[0]

@@ -120,7 +120,7 @@ class FacetConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
-class CycleStage:
+class CycleStageConfig:
     """Plain time stepping for a fixed number of steps."""
 
     kind: str = _f("cycle", choices=("cycle",))
@@ -130,7 +130,7 @@ class CycleStage:
 
 
 @dataclass(frozen=True, kw_only=True)
-class GenerateStage:
+class GenerateStageConfig:
     """Radius expansion to the specimen's target porosity in the mould (gravity off, rings held, top cap servoed)."""
 
     kind: str = _f("generate", choices=("generate",))
@@ -172,7 +172,7 @@ class GenerateStage:
 
 
 @dataclass(frozen=True, kw_only=True)
-class SettleStage:
+class SettleStageConfig:
     """Gravity on, until the mean unbalanced-force ratio falls below `ratio`; the top cap keeps a small
     servo stress, so that no loose layer forms under it."""
 
@@ -189,7 +189,7 @@ class SettleStage:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ConsolidateStage:
+class ConsolidateStageConfig:
     """Top-cap servo to `stress`, held until stress and unbalanced force are steady."""
 
     kind: str = _f("consolidate", choices=("consolidate",))
@@ -205,7 +205,7 @@ class ConsolidateStage:
 
 
 @dataclass(frozen=True, kw_only=True)
-class ShearStage:
+class ShearStageConfig:
     """The bottom cap moves along a shear path; the top cap is servoed (drained) or held."""
 
     kind: str = _f("shear", choices=("shear",))
@@ -335,9 +335,9 @@ class OutputConfig:
                                                  "for tdem report's roses and profiles, e.g. [0.05, 0.15, 0.2, 0.4]")
 
 
-STAGE_KINDS: dict[str, type] = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,
-                                 "consolidate": ConsolidateStage, "shear": ShearStage}
-StageConfig = CycleStage | GenerateStage | SettleStage | ConsolidateStage | ShearStage
+StageConfig = CycleStageConfig | GenerateStageConfig | SettleStageConfig | ConsolidateStageConfig | ShearStageConfig
+# The stage kinds, each named once: by its config's `kind` field.
+STAGE_KINDS: dict[str, type] = {tp.__dataclass_fields__["kind"].default: tp for tp in StageConfig.__args__}
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -21,11 +21,11 @@ _SECTIONS = (("simulation", schema.SimulationConfig), ("damping", schema.Damping
              ("specimen.grading", schema.GradingConfig), ("ring", schema.RingConfig),
              ("caps", schema.CapConfig), ("servo", schema.ServoConfig), ("output", schema.OutputConfig),
              ("viz", schema.VizConfig),
-             ("[[stages]] kind = \"generate\"", schema.GenerateStage),
-             ("[[stages]] kind = \"settle\"", schema.SettleStage),
-             ("[[stages]] kind = \"consolidate\"", schema.ConsolidateStage),
-             ("[[stages]] kind = \"shear\"", schema.ShearStage),
-             ("[[stages]] kind = \"cycle\" (scenes)", schema.CycleStage),
+             ("[[stages]] kind = \"generate\"", schema.GenerateStageConfig),
+             ("[[stages]] kind = \"settle\"", schema.SettleStageConfig),
+             ("[[stages]] kind = \"consolidate\"", schema.ConsolidateStageConfig),
+             ("[[stages]] kind = \"shear\"", schema.ShearStageConfig),
+             ("[[stages]] kind = \"cycle\" (scenes)", schema.CycleStageConfig),
              ("[[balls]] (scenes)", schema.BallConfig), ("[[facets]] (scenes)", schema.FacetConfig))
 
 

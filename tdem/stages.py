@@ -15,6 +15,8 @@ from typing import Protocol
 import numpy as np
 
 from . import boundaries, laws
+from .config import (ConsolidateStageConfig, CycleStageConfig, GenerateStageConfig, SettleStageConfig,
+                     ShearStageConfig)
 from .model import BALL_BALL, BALL_FACET, BALL_PEBBLE
 from .simulation import Simulation
 from .specimen import CAP_BOTTOM, CAP_TOP
@@ -852,9 +854,11 @@ def _log_fraction(first: float, now: float, target: float) -> float | None:
     return min(1.0, max(0.0, math.log(first / now) / math.log(first / target)))
 
 
-STAGES = {"cycle": CycleStage, "generate": GenerateStage, "settle": SettleStage,
-          "consolidate": ConsolidateStage, "shear": ShearStage}
+# Each stage's behaviour beside the config it runs; the kinds themselves are listed once, in
+# tdem.config.STAGE_KINDS (a test checks that every kind has its behaviour).
+BEHAVIOURS = {CycleStageConfig: CycleStage, GenerateStageConfig: GenerateStage, SettleStageConfig: SettleStage,
+              ConsolidateStageConfig: ConsolidateStage, ShearStageConfig: ShearStage}
 
 
 def build_stages(config) -> list:
-    return [STAGES[s.kind](s) for s in config.stages]
+    return [BEHAVIOURS[type(s)](s) for s in config.stages]

@@ -268,3 +268,12 @@ def test_the_embedded_default_is_configs_quick_toml():
     from tdem import cli
 
     assert cli.default_config_text() == (Path(__file__).parents[1] / "configs" / "quick.toml").read_text()
+
+
+def test_every_stage_kind_has_its_behaviour_and_its_name_once():
+    from tdem import stages
+
+    assert list(config.STAGE_KINDS) == ["cycle", "generate", "settle", "consolidate", "shear"]
+    assert set(stages.BEHAVIOURS) == set(config.STAGE_KINDS.values())
+    # A config class and the behaviour that runs it are two things with two names.
+    assert all(cfg.__name__ == behaviour.__name__ + "Config" for cfg, behaviour in stages.BEHAVIOURS.items())

@@ -282,7 +282,7 @@ def test_shear_paths_start_at_zero_and_have_consistent_rates(kind):
 def _continue(small_run, **shear):
     """Run one more shear stage on the small specimen (after its drained shear)."""
     run, _, cfg = small_run
-    stage_cfg = config.ShearStage(record_every=500, **shear)
+    stage_cfg = config.ShearStageConfig(record_every=500, **shear)
     follow = stages.Run(sim=run.sim, sinks=[], stage_names=("more",), config=cfg, specimen=run.specimen,
                         vertical_target=run.vertical_target, height_reference=run.height_reference)
     stage = stages.ShearStage(stage_cfg)
