@@ -218,8 +218,6 @@ class ShearStageConfig:
     amplitude: float = _f(0.05, gt=0.0, doc="cyclic/bidirectional paths: strain amplitude [-]")
     cycles: float = _f(1.0, gt=0.0, doc="cyclic/bidirectional paths: number of cycles")
     stress: float = _f(0.0, min=0.0, doc="drained vertical stress [Pa]; 0 keeps the consolidation target")
-    ramp_time: float = _f(0.0, min=0.0, doc="the bottom cap's speed rises linearly from zero over this time, "
-                          "along the same path [s]; 0 starts at full speed")
     max_steps: int = _f(2000000, gt=0)
     record_every: int = _f(2000, gt=0)
 

@@ -748,22 +748,6 @@ class ConsolidateStage(Stage):
         return 0.5 + 0.25 * held + 0.25 * (steady or 0.0)
 
 
-def ramp_factor(time: float, ramp_time: float) -> float:
-    """The bottom cap's speed over its full speed at ``time`` [s] into shear: rising linearly from 0
-    to 1 over ``ramp_time`` [s] (0: 1 from the start). A cap started at full speed v sends a shear
-    wave of stress about rho c v through the specimen (rho its density, c its shear-wave speed);
-    a ramp of several wave transits removes that start."""
-    return 1.0 if ramp_time <= 0.0 else min(1.0, time / ramp_time)
-
-
-def path_time(time: float, ramp_time: float) -> float:
-    """The integral of ramp_factor from 0 to ``time`` [s]: how far along the path (in seconds at full
-    speed) the cap has gone, so that a ramped start follows the same path, only later."""
-    if ramp_time <= 0.0 or time >= ramp_time:
-        return time - 0.5 * max(ramp_time, 0.0)
-    return 0.5 * time * time / ramp_time
-
-
 def shear_path(kind: str, amplitude: float):
     """Strain path gamma(phi) -> (along, across) the shear direction, and its derivative."""
     a = amplitude
@@ -814,7 +798,7 @@ class ShearStage(Stage):
         self._set_cap_velocity(run)
 
     def _phase(self, run: Run) -> float:
-        return self.omega * path_time(self.taken(run) * run.sim.model.dt, self.config.ramp_time)
+        return self.omega * self.taken(run) * run.sim.model.dt
 
     def _set_cap_velocity(self, run: Run) -> None:
         cfg = self.config
@@ -824,10 +808,8 @@ class ShearStage(Stage):
             _, rate = shear_path(cfg.path, cfg.amplitude)
             d_along, d_across = rate(self._phase(run))
             rate_along, rate_across = d_along * self.omega, d_across * self.omega
-        # The speed until the next update, at that interval's middle (exact for the linear ramp).
-        middle = (self.taken(run) + 0.5 * self.steps_until_update(run)) * run.sim.model.dt
-        speed = self.servo.height * ramp_factor(middle, cfg.ramp_time)
-        run.sim.control.set_facet_velocity(CAP_BOTTOM, speed * (rate_along * self.along + rate_across * self.across))
+        height = self.servo.height
+        run.sim.control.set_facet_velocity(CAP_BOTTOM, height * (rate_along * self.along + rate_across * self.across))
 
     def steps_until_update(self, run: Run) -> int:
         every = run.config.servo.every

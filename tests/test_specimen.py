@@ -279,20 +279,6 @@ def test_shear_paths_start_at_zero_and_have_consistent_rates(kind):
             assert math.hypot(along, across - 0.05) == pytest.approx(0.05, rel=1e-12)
 
 
-def test_ramp_factor_and_path_time_closed_forms():
-    ramp = 1.0e-3
-    assert stages.ramp_factor(0.0, ramp) == 0.0 and stages.ramp_factor(0.25e-3, ramp) == 0.25
-    assert stages.ramp_factor(ramp, ramp) == 1.0 and stages.ramp_factor(5e-3, ramp) == 1.0
-    assert stages.ramp_factor(0.0, 0.0) == 1.0 and stages.path_time(0.3, 0.0) == 0.3  # no ramp: no change
-    assert stages.path_time(0.5e-3, ramp) == pytest.approx(0.125e-3, rel=1e-15)  # t^2 / 2T
-    assert stages.path_time(ramp, ramp) == pytest.approx(0.5e-3, rel=1e-15)
-    assert stages.path_time(3e-3, ramp) == pytest.approx(2.5e-3, rel=1e-15)  # half the ramp behind, for good
-    for t in np.linspace(0.05e-3, 2.5e-3, 12):  # path time is the integral of the speed factor
-        h = 1e-9
-        numeric = (stages.path_time(t + h, ramp) - stages.path_time(t - h, ramp)) / (2 * h)
-        assert numeric == pytest.approx(stages.ramp_factor(t, ramp), abs=1e-6)
-
-
 def _continue(small_run, **shear):
     """Run one more shear stage on the small specimen (after its drained shear)."""
     run, _, cfg = small_run
@@ -313,30 +299,10 @@ def test_constant_volume_shear_holds_the_height(small_run):
     assert stages.escaped(follow) is None
 
 
-def test_a_ramped_start_moves_the_cap_by_the_ramps_integral(small_run):
-    # Top cap held: the height is constant, and the speed set at each update is the ramp's value at
-    # the middle of the coming interval, so the displacement is rate x height x path_time exactly
-    # (to round-off) while the updates fall on the ramp's end.
-    run, _, cfg = small_run
-    dt, every = cfg.simulation.dt, cfg.servo.every
-    ramp = 200 * every * dt
-    follow, stage, _ = _continue(small_run, mode="constant_volume", strain_rate=2.0, target_strain=0.004,
-                                 ramp_time=ramp)
-    displacement = float((follow.sim.state.facet_point.to_numpy()[CAP_BOTTOM] - follow.shear_start) @ stage.along)
-    elapsed = stage.taken(follow) * dt
-    assert elapsed > ramp
-    expected = 2.0 * stage.servo.height * stages.path_time(elapsed, ramp)
-    assert displacement == pytest.approx(expected, rel=1e-9)
-    # The same strain at full speed from the start would have been reached half a ramp sooner.
-    assert elapsed == pytest.approx(0.004 / 2.0 + ramp / 2, abs=2 * every * dt)
-
-
-@pytest.mark.parametrize("ramp_steps", [0, 100])
-def test_circle_path_moves_the_bottom_cap_along_the_circle(small_run, ramp_steps):
+def test_circle_path_moves_the_bottom_cap_along_the_circle(small_run):
     amplitude = 0.004
-    _, _, cfg = small_run
     follow, stage, _ = _continue(small_run, path="circle", amplitude=amplitude, cycles=0.25, strain_rate=2.0,
-                                 direction_deg=30.0, ramp_time=ramp_steps * cfg.simulation.dt)
+                                 direction_deg=30.0)
     cap = follow.sim.state.facet_point.to_numpy()[CAP_BOTTOM]
     displacement = cap - follow.shear_start
     height = stage.servo.height
