@@ -46,7 +46,8 @@ import warnings  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from .config import ConfigError, effective_toml, load, load_text  # noqa: E402
+from .config import (FORCE_SELECTIONS, FRAME_FORCE_SELECTIONS, FRAME_VIEWS, LIVE_COLORS,  # noqa: E402
+                     RENDER_COLORS, RERUN_MODES, ConfigError, effective_toml, load, load_text)
 from .interrupts import Interrupted, Interrupts  # noqa: E402
 from .rundir import BadInput  # noqa: E402
 
@@ -101,11 +102,11 @@ def _parser() -> argparse.ArgumentParser:
     viz.add_argument("--log-every", type=int, help="steps between rerun logs of the 3-D scene (viz.log_every)")
     viz.add_argument("--frame-every", type=int, help="steps between PNG frames in DIR/frames, 0 none "
                                                       "(viz.frame_every)")
-    viz.add_argument("--color-by", choices=("displacement", "velocity", "stage"),
+    viz.add_argument("--color-by", choices=LIVE_COLORS,
                      help="particle colour in rerun and frames (viz.color_by)")
     viz.add_argument("--color-range", metavar="LO,HI",
                      help="fixed colour-bar range of frames in m (m/s for velocity) (viz.color_range)")
-    viz.add_argument("--forces", choices=("all", "above_mean", "none"),
+    viz.add_argument("--forces", choices=FORCE_SELECTIONS,
                      help="which contact forces rerun logs (viz.forces)")
     viz.add_argument("--force-range", metavar="LO,HI",
                      help="fixed normal-force range of force frames and rerun's network in N (viz.force_range; "
@@ -118,16 +119,16 @@ def _parser() -> argparse.ArgumentParser:
                       help="print the reference of every key (unit, default, allowed values) as Markdown")
     render = sub.add_parser("render", help="render PNG frames (and an animation) from a run's snapshots")
     render.add_argument("run_dir", help="a directory holding results.h5")
-    render.add_argument("--view", action="append", choices=("cutaway", "forces", "slice", "all"),
+    render.add_argument("--view", action="append", choices=FRAME_VIEWS + ("all",),
                         help="view to render (repeat for several; default all three)")
-    render.add_argument("--color-by", default="displacement", choices=("displacement", "velocity", "radius"),
+    render.add_argument("--color-by", default="displacement", choices=RENDER_COLORS,
                         help="particle colour of the cut-away view (default displacement)")
     render.add_argument("--color-range", metavar="LO,HI",
                         help="colour-bar range in m (m/s, m for radius); default: the range over all snapshots")
     render.add_argument("--force-range", metavar="LO,HI",
                         help="normal-force range of the force views in N (default: the run's viz.force_range or "
                              "0 to 4 sigma d^2, as its live frames)")
-    render.add_argument("--forces", default="above_mean", choices=("all", "above_mean"),
+    render.add_argument("--forces", default="above_mean", choices=FRAME_FORCE_SELECTIONS,
                         help="contacts the force view draws (default above_mean: the strong chains)")
     render.add_argument("--animate", action="store_true", help="also assemble an animation per view "
                                                                "(MP4 with imageio-ffmpeg, GIF otherwise)")
@@ -384,7 +385,7 @@ def viz_overrides(args: argparse.Namespace) -> tuple[str, ...]:
 
     values: dict = {}
     if args.rerun:
-        if (args.rerun[0] not in ("save", "serve", "connect")
+        if (args.rerun[0] not in RERUN_MODES[1:]
                 or (args.rerun[0] == "connect") != (len(args.rerun) == 2) or len(args.rerun) > 2):
             raise BadInput("--rerun: expected 'save', 'serve' or 'connect URL'")
         values["rerun"] = args.rerun[0]

@@ -41,13 +41,25 @@ def _f(default: Any = dataclasses.MISSING, **checks: Any) -> Any:
 # Sections
 
 
+# Lists of choices, each written once (the config's checks, the CLI's flags, tdem.runtime and
+# tdem.viz take them from here).
+ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")  # Taichi backends
+RERUN_MODES = ("none", "save", "serve", "connect")  # viz.rerun
+FRAME_VIEWS = ("cutaway", "forces", "slice")  # PNG views, live (viz.frame_views) and tdem render
+LIVE_COLORS = ("displacement", "velocity", "stage")  # viz.color_by
+RENDER_COLORS = ("displacement", "velocity", "radius")  # tdem render --color-by (snapshots have radii, no stage)
+FORCE_SELECTIONS = ("all", "above_mean", "none")  # viz.forces: contacts rerun logs
+FRAME_FORCE_SELECTIONS = ("all", "above_mean")  # contacts a force frame draws
+RERUN_SERVE_PORT = 9877  # rerun = serve: not 9876, the viewer's own (`rerun URL` would hand the stream to itself)
+
+
 @dataclass(frozen=True, kw_only=True)
 class SimulationConfig:
     """Time stepping and where it runs."""
 
     dt: float = _f(1.0e-6, gt=0.0, doc="time step [s]")
     gravity: Vec3 = _f((0.0, 0.0, -9.81), doc="gravitational acceleration [m/s^2]")
-    arch: str = _f("cpu", choices=("cpu", "cuda", "gpu", "vulkan", "metal"))
+    arch: str = _f("cpu", choices=ARCHES)
     seed: int = _f(0, min=0, max=2**63 - 1, doc="seed for every random choice of the run")
 
 
@@ -294,22 +306,22 @@ class ServoConfig:
 class VizConfig:
     """Live and headless visualisation; each `tdem run` viz flag is a shorthand for `--set viz.<key>=...`."""
 
-    rerun: str = _f("none", choices=("none", "save", "serve", "connect"),
+    rerun: str = _f("none", choices=RERUN_MODES,
                     doc="save: DIR/tdem.rrd; serve: gRPC on 127.0.0.1 (+ file); connect: to rerun_url (+ file)")
     rerun_url: str = _f("", doc="viewer URL for rerun = connect, e.g. rerun+http://127.0.0.1:9876/proxy")
-    rerun_port: int = _f(9877, min=1, max=65535, doc="port for rerun = serve (not 9876, the viewer's own default)")
+    rerun_port: int = _f(RERUN_SERVE_PORT, min=1, max=65535, doc="port for rerun = serve (not 9876, the viewer's own default)")
     serve_linger: float = _f(600.0, min=0.0, doc="rerun = serve: seconds the server stays up after the run "
                                                  "(Ctrl-C ends it sooner); 0 = stop with the run [s]")
     log_every: int = _f(1000, gt=0, doc="steps between rerun logs of the 3-D scene and roses (the series are "
                                         "logged at every record)")
-    forces: str = _f("all", choices=("all", "above_mean", "none"), doc="contact forces rerun logs")
+    forces: str = _f("all", choices=FORCE_SELECTIONS, doc="contact forces rerun logs")
     frame_every: int = _f(0, min=0, doc="steps between PNG frames in DIR/frames; 0 = none")
-    frame_views: tuple[str, ...] = _f(("cutaway", "forces", "slice"), choices=("cutaway", "forces", "slice"),
+    frame_views: tuple[str, ...] = _f(FRAME_VIEWS, choices=FRAME_VIEWS,
                                       doc="views rendered as PNG frames")
-    frame_forces: str = _f("above_mean", choices=("all", "above_mean"),
+    frame_forces: str = _f("above_mean", choices=FRAME_FORCE_SELECTIONS,
                            doc="contacts the force-network frame draws (above_mean: the strong chains)")
     resolution: tuple[int, int] = _f((1280, 720), doc="PNG frame width, height [px]")
-    color_by: str = _f("displacement", choices=("displacement", "velocity", "stage"),
+    color_by: str = _f("displacement", choices=LIVE_COLORS,
                        doc="particle colour in rerun and frames (frames use displacement for stage)")
     color_range: tuple[float, float] = _f((0.0, 0.0), doc="colour-bar range of frames, fixed for the run; [0, 0] "
                                                           "= from the config (bottom-cap travel or speed in "

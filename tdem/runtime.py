@@ -12,7 +12,7 @@ import os
 
 import taichi as ti
 
-ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")
+from .config import ARCHES  # noqa: F401  (re-exported: the one list of arches)
 
 _active_arch: str | None = None
 

@@ -20,6 +20,8 @@ import tomllib
 
 import numpy as np
 
+from tdem.config import ARCHES
+
 
 def build_config_text(box: float, height: float) -> str:
     facets = []
@@ -95,7 +97,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=14000, help="number of balls")
     parser.add_argument("--steps", type=int, default=2000, help="timed steps")
     parser.add_argument("--settle", type=int, default=3000, help="settling steps before timing")
-    parser.add_argument("--arch", default="cpu")
+    parser.add_argument("--arch", default="cpu", choices=ARCHES)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--chunks", type=int, default=10, help="timed chunks; the median and the best are reported")

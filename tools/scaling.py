@@ -29,6 +29,8 @@ import time
 
 import numpy as np
 
+from tdem.config import ARCHES
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench import build_bed  # noqa: E402  (tools/ is a folder of scripts, not a package)
 
@@ -39,7 +41,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=10, help="timed chunks per size, taken in turn")
     parser.add_argument("--work", type=float, default=4e6, help="particle-steps per chunk (steps = work / balls)")
     parser.add_argument("--settle", type=int, default=1500, help="settling steps of each bed before timing")
-    parser.add_argument("--arch", default="cpu")
+    parser.add_argument("--arch", default="cpu", choices=ARCHES)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     args = parser.parse_args()

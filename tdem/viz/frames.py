@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from tdem import analysis
+from tdem.config import FRAME_VIEWS
 from tdem.viz.frame import Frame
 
-VIEWS = ("cutaway", "forces", "slice")
+VIEWS = FRAME_VIEWS
 SLICE_HALF_WIDTH = 0.002  # [m] the paper's Fig. 11 slab, y = -2 to 2 mm
 
 

@@ -30,14 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from tdem.config import FORCE_SELECTIONS, LIVE_COLORS, RERUN_MODES, RERUN_SERVE_PORT
 from tdem.viz.frame import Frame, cap_plates, ring_outlines
 from tdem.viz.render import Camera, colormap
 
-MODES = ("save", "serve", "connect")
-COLOR_BY = ("displacement", "velocity", "stage")
-FORCES = ("all", "above_mean", "none")
+MODES = RERUN_MODES[1:]  # "none" is no logger
+COLOR_BY = LIVE_COLORS
+FORCES = FORCE_SELECTIONS
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a viewer started with `rerun` listens
-SERVE_PORT = 9877  # `serve` default: not 9876, or `rerun URL` would hand the stream to itself and exit
+SERVE_PORT = RERUN_SERVE_PORT  # `serve` default
 
 # The series, grouped by unit into one plot each: (entity folder, view title, [(name, label, scale)]).
 # `scale` turns the stored SI value into the plotted unit.
