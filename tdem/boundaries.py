@@ -33,7 +33,7 @@ import taichi as ti
 
 from . import laws
 from .laws import BALL_FACET, BALL_PEBBLE
-from .storage import F1, F2, I1, I2, RADIUS, REF, RINGS_FREE, V1, V2, V3, View, X, scalars, vectors
+from .storage import F1, F2, I1, I2, MASS, RADIUS, REF, RINGS_FREE, V1, V2, V3, View, X, scalars, vectors
 from .storage import V as VEL
 from .neighbors import ACTIVE as SLOT_ACTIVE
 from .neighbors import FORCE as SLOT_FORCE
@@ -205,35 +205,43 @@ def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: V2,
         load[f] = total
 
 
-@ti.kernel
-def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, ball_count: ti.i32, cap: ti.i32, other_cap: ti.i32, emod: ti.f64,
-              block_load: V2, out: F1):
-    """What the servo needs in one launch and one read-back.
+def _cap_state_kernel(law_key: str):
+    """cap_state for one law key (the ball-facet law closed over: a compute graph takes no templates)."""
+    law = laws.family_laws(law_key)[BALL_FACET]
 
-    out[0] <- z force of the balls on plane `cap` [N]; out[1] <- the summed
-    normal stiffness of its active contacts, pi E r each [N/m]; out[2] <- the
-    z distance from `other_cap` to `cap` [m]. Block partial sums, then in
-    block order (deterministic).
-    """
-    blocks = (ball_count + BLOCK - 1) // BLOCK
-    for block in range(blocks):
-        load = 0.0
-        stiffness = 0.0
-        for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
-            if fa[i, cap] == 1:
-                load -= fv[i, cap, FORCE][2]
-                stiffness += math.pi * emod * ps[RADIUS, i]
-        block_load[block, 0] = vec3(load, stiffness, 0.0)
-    ti.loop_config(serialize=True)
-    for _ in range(1):  # one serial task: its locals never cross a task boundary (SPIR-V backends)
-        total_load = 0.0
-        total_stiffness = 0.0
+    @ti.kernel
+    def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, params: F2, ball_count: ti.i32, cap: ti.i32, other_cap: ti.i32,
+                  block_load: V2, out: F1):
+        """What the servo needs in one launch and one read-back.
+
+        out[0] <- z force of the balls on plane `cap` [N]; out[1] <- the summed
+        normal stiffness of its active contacts, each the kn of the ball-facet
+        law (`params`: the active family table) [N/m]; out[2] <- the z distance
+        from `other_cap` to `cap` [m]. Block partial sums, then in block order
+        (deterministic).
+        """
+        blocks = (ball_count + BLOCK - 1) // BLOCK
         for block in range(blocks):
-            total_load += block_load[block, 0][0]
-            total_stiffness += block_load[block, 0][1]
-        out[0] = total_load
-        out[1] = total_stiffness
-        out[2] = fg[cap, POINT][2] - fg[other_cap, POINT][2]
+            load = 0.0
+            stiffness = 0.0
+            for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
+                if fa[i, cap] == 1:
+                    load -= fv[i, cap, FORCE][2]
+                    stiffness += ti.static(law.constants)(params, BALL_FACET, -1.0, ps[RADIUS, i], -1.0,
+                                                          ps[MASS, i]).kn
+            block_load[block, 0] = vec3(load, stiffness, 0.0)
+        ti.loop_config(serialize=True)
+        for _ in range(1):  # one serial task: its locals never cross a task boundary (SPIR-V backends)
+            total_load = 0.0
+            total_stiffness = 0.0
+            for block in range(blocks):
+                total_load += block_load[block, 0][0]
+                total_stiffness += block_load[block, 0][1]
+            out[0] = total_load
+            out[1] = total_stiffness
+            out[2] = fg[cap, POINT][2] - fg[other_cap, POINT][2]
+
+    return cap_state
 
 
 class Rings:
@@ -393,8 +401,8 @@ class CapGrips:
     will be). ``load`` (F, 2) vec3, summed by `grip_loads` when the servo or a record
     reads it: [0] the force of the balls on each facet's
     grips [N] (summed through the reverse list, deterministic), [1] x: the
-    summed r_min^2 / (r1 + r2) of its active grip contacts [m] (pi E times it
-    is their normal stiffness, for the servo), y: how many there are. A model
+    summed normal stiffness of its active grip contacts (the ball-facet law's
+    kn) [N/m], for the servo, y: how many there are. A model
     without grips keeps one-entry arrays and a count of 0.
     """
 
@@ -426,31 +434,52 @@ class CapGrips:
         motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
 
 
-@ti.kernel
-def grip_loads(ps: F2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: V2, grip_start: ti.i32, grip_count: ti.i32,
-               facet_count: ti.i32):
-    """CapGrips.load from the last step's slot loads (launched by the servo's and the records' reads,
-    not by every step): the force of the balls on each facet's grips and the stiffness measure of
-    their active contacts."""
-    for f in range(facet_count):  # a few facets: one thread each, its grips in index order
-        force = vec3(0.0)
-        stiffness = 0.0
-        contacts = 0.0
-        for g in range(grip_count):
-            if grip_cap[g] == f:
-                q = grip_start + g
-                rq = ps[RADIUS, q]
-                for k in range(rev[q, 0]):
-                    slot = rev[q, 1 + k]
-                    i = si[slot, SLOT_OWNER]
-                    force += sv[slot, SLOT_FORCE]
-                    if si[slot, SLOT_ACTIVE] == 1:
-                        ri = ps[RADIUS, i]
-                        r_min = ti.min(ri, rq)
-                        stiffness += r_min * r_min / (ri + rq)
-                        contacts += 1.0
-        load[f, 0] = force
-        load[f, 1] = vec3(stiffness, contacts, 0.0)
+def _grip_loads_kernel(law_key: str):
+    """grip_loads for one law key (the ball-facet law closed over, as in _cap_state_kernel)."""
+    law = laws.family_laws(law_key)[BALL_FACET]
+
+    @ti.kernel
+    def grip_loads(ps: F2, params: F2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: V2, grip_start: ti.i32,
+                   grip_count: ti.i32, facet_count: ti.i32):
+        """CapGrips.load from the last step's slot loads (launched by the servo's and the records' reads,
+        not by every step): the force of the balls on each facet's grips, and the summed normal stiffness
+        (the ball-facet law's kn) and number of their active contacts."""
+        for f in range(facet_count):  # a few facets: one thread each, its grips in index order
+            force = vec3(0.0)
+            stiffness = 0.0
+            contacts = 0.0
+            for g in range(grip_count):
+                if grip_cap[g] == f:
+                    q = grip_start + g
+                    for k in range(rev[q, 0]):
+                        slot = rev[q, 1 + k]
+                        i = si[slot, SLOT_OWNER]
+                        force += sv[slot, SLOT_FORCE]
+                        if si[slot, SLOT_ACTIVE] == 1:
+                            stiffness += ti.static(law.constants)(params, BALL_FACET, ps[RADIUS, i], ps[RADIUS, q],
+                                                                  ps[MASS, i], ps[MASS, q]).kn
+                            contacts += 1.0
+            load[f, 0] = force
+            load[f, 1] = vec3(stiffness, contacts, 0.0)
+
+    return grip_loads
+
+
+_KERNELS: dict = {}
+
+
+def cap_state_kernel(law_key: str):
+    """The cap_state kernel of a law key, built once per process."""
+    if ("cap_state", law_key) not in _KERNELS:
+        _KERNELS[("cap_state", law_key)] = _cap_state_kernel(law_key)
+    return _KERNELS[("cap_state", law_key)]
+
+
+def grip_loads_kernel(law_key: str):
+    """The grip_loads kernel of a law key, built once per process."""
+    if ("grip_loads", law_key) not in _KERNELS:
+        _KERNELS[("grip_loads", law_key)] = _grip_loads_kernel(law_key)
+    return _KERNELS[("grip_loads", law_key)]
 
 
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,

@@ -12,6 +12,7 @@ piece 1 at the contact point.
 
 
 import math
+import typing
 
 import taichi as ti
 
@@ -205,11 +206,31 @@ def rrlinear(c: ContactConstants, overlap: ti.f64, normal: vec3, rel_velocity: v
                          roll_moment=roll_moment, normal_spring=normal_spring, sliding=sliding)
 
 
+def rrlinear_normal_stiffness(row, radius_1: float, radius_2: float) -> float:
+    """rrlinear_constants' kn [N/m] on the host, for one family's parameter row (Model.family_params)
+    and two radii (``radius_1 <= 0``: a facet): what the critical time step uses. A test keeps it
+    equal to the device's kn."""
+    r_min, inv_length = radius_2, 1.0 / radius_2
+    if radius_1 > 0.0:
+        r_min, inv_length = min(radius_1, radius_2), 1.0 / (radius_1 + radius_2)
+    return math.pi * float(row[EMOD]) * r_min * r_min * inv_length
+
+
+class Law(typing.NamedTuple):
+    """A registered contact law: its per-contact constants (a ti.func of the family table, the
+    family and the two pieces; their ``kn`` is the normal stiffness the servo sums), its evaluation
+    (a ti.func of the constants, geometry, motion and history) and its normal stiffness on the host
+    (the critical time step's)."""
+
+    constants: typing.Callable
+    evaluate: typing.Callable
+    normal_stiffness: typing.Callable
+
+
 # One registry of contact laws, addressed by the name a family's config gives
 # (contact.<family>.model; tdem.config.CONTACT_MODELS lists the same names).
-# A law is its constants (from the family row and the two pieces) and its
-# evaluation; the contact kernel picks a family's law at compile time.
-LAWS = {"rrlinear": (rrlinear_constants, rrlinear)}
+# The contact kernel picks a family's law at compile time.
+LAWS = {"rrlinear": Law(rrlinear_constants, rrlinear, rrlinear_normal_stiffness)}
 
 
 def family_laws(key: str) -> tuple:
@@ -234,6 +255,7 @@ def evaluate(law: ti.template(), params: ti.template(), family: ti.i32, radius_1
     result = ContactResult(force=vec3(0.0), moment=vec3(0.0), shear_spring=vec3(0.0), roll_moment=vec3(0.0),
                            normal_spring=0.0, sliding=0)
     if overlap > 0.0:
-        c = ti.static(law[0])(params, family, radius_1, radius_2, mass_1, mass_2)
-        result = ti.static(law[1])(c, overlap, normal, rel_velocity, rel_spin, mean_spin, shear_old, roll_old, was_active, dt)
+        c = ti.static(law.constants)(params, family, radius_1, radius_2, mass_1, mass_2)
+        result = ti.static(law.evaluate)(c, overlap, normal, rel_velocity, rel_spin, mean_spin, shear_old, roll_old,
+                                         was_active, dt)
     return result

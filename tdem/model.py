@@ -162,24 +162,24 @@ def critical_timestep(model: Model, scale: float = 1.0) -> float:
     """sqrt(m/k) of the smallest ball on the stiffest contact it can form [s], at ``1/scale`` times
     its initial radius (a specimen starts at a reduced radius: pass its initial scale).
 
-    Only the families the run can form count (README Formulas 4,
-    kn = pi E r_min^2 / L): ball-ball between two of the smallest balls
-    (pi E r / 2), ball-facet when there are planes (pi E r), ball-pebble when
-    there are rings (pi E min(r, rp)^2 / (r + rp); a smooth ring face pi E r).
-    sqrt(m/k) grows with the radius (m ~ r^3, k ~ r).
+    Only the families the run can form count, each with the normal stiffness its own law gives
+    (Law.normal_stiffness; rrlinear, README Formulas 4: kn = pi E r_min^2 / L): ball-ball between
+    two of the smallest balls, ball-facet when there are planes, ball-pebble when there are rings
+    (a pebble of its radius, or a smooth ring's face). For rrlinear sqrt(m/k) grows with the
+    radius (m ~ r^3, k ~ r).
     """
     b = model.ball_count
     smallest = int(np.argmin(model.initial_radius[:b]))
     r = float(model.initial_radius[smallest]) / scale
     mass = float(model.initial_mass[smallest]) / scale**3
-    emod = model.family_params[:, laws.EMOD]
-    stiffness = [math.pi * emod[BALL_BALL] * r / 2.0] if b > 1 else []
+
+    def stiffness_of(family: int, other_radius: float) -> float:
+        law = laws.LAWS[model.law_names[family]]
+        return law.normal_stiffness(model.family_params[family], other_radius, r)
+
+    stiffness = [stiffness_of(BALL_BALL, r)] if b > 1 else []
     if model.facet_count:
-        stiffness.append(math.pi * emod[BALL_FACET] * r)
+        stiffness.append(stiffness_of(BALL_FACET, -1.0))
     if model.rings is not None:
-        if model.rings.smooth:
-            stiffness.append(math.pi * emod[BALL_PEBBLE] * r)
-        else:
-            rp = float(model.rings.pebble_radius)
-            stiffness.append(math.pi * emod[BALL_PEBBLE] * min(r, rp) ** 2 / (r + rp))
+        stiffness.append(stiffness_of(BALL_PEBBLE, -1.0 if model.rings.smooth else float(model.rings.pebble_radius)))
     return math.sqrt(mass / max(stiffness)) if stiffness else math.inf

@@ -234,25 +234,28 @@ class Simulation:
     def _grip_loads(self) -> np.ndarray:
         """(F, 2, 3) CapGrips.load, summed now from the last step's slot loads (see boundaries.grip_loads)."""
         s, m = self.state, self.model
-        launcher(boundaries.grip_loads)(s.ps, s.slots.sv, s.slots.si, s.reverse.rev, m.grip_cap, s.grips.load,
-                                        m.grip_start, m.grip_count, m.facet_count)
+        launcher(boundaries.grip_loads_kernel(m.law_key))(s.ps, self.control.params, s.slots.sv, s.slots.si,
+                                                          s.reverse.rev, m.grip_cap, s.grips.load, m.grip_start,
+                                                          m.grip_count, m.facet_count)
         return s.grips.load.to_numpy()
 
     def facet_point(self, index: int) -> np.ndarray:
         """(3,) current point of facet ``index`` [m] (one element read, no kernel launch)."""
         return read_vector(self.state.planes.fg, index, boundaries.POINT)
 
-    def cap_state(self, cap: int, other_cap: int, emod: float) -> tuple[float, float, float]:
-        """(z load of the balls on facet ``cap`` [N], summed normal stiffness pi E r of its contacts [N/m],
-        z distance from ``other_cap`` [m]) in one launch and one read-back."""
+    def cap_state(self, cap: int, other_cap: int) -> tuple[float, float, float]:
+        """(z load of the balls on facet ``cap`` [N], summed normal stiffness of its contacts, each the
+        ball-facet law's kn under the active family table [N/m], z distance from ``other_cap`` [m]) in one
+        launch and one read-back (two with cap grips)."""
         planes = self.state.planes
-        launcher(boundaries.cap_state)(planes.fv, planes.fa, planes.fg, self.state.ps, self.model.ball_count, cap,
-                                       other_cap, emod, planes.block_load, self._servo_out)
+        launcher(boundaries.cap_state_kernel(self.model.law_key))(
+            planes.fv, planes.fa, planes.fg, self.state.ps, self.control.params, self.model.ball_count, cap,
+            other_cap, planes.block_load, self._servo_out)
         load, stiffness, height = (read(self._servo_out, k) for k in range(3))
         if self.model.grip_count:  # the cap's glued balls or ridges carry part of its load
-            grip_force, (geometric, _, _) = self._grip_loads()[cap]
+            grip_force, (grip_stiffness, _, _) = self._grip_loads()[cap]
             load += grip_force[2]  # the force on the grips is the force on the cap
-            stiffness += math.pi * emod * geometric
+            stiffness += grip_stiffness
         return float(load), float(stiffness), float(height)
 
     def device_bytes(self) -> int:

@@ -321,9 +321,7 @@ def _record(run: Run, stage_index: int) -> None:
 
 def cap_state(run: Run) -> tuple[float, float, float]:
     """(vertical stress on the top cap [Pa], height [m], summed top-cap contact stiffness [N/m])."""
-    sim = run.sim
-    emod = float(sim.model.family_params[BALL_FACET, laws.EMOD])
-    load, stiffness, height = sim.cap_state(CAP_TOP, CAP_BOTTOM, emod)
+    load, stiffness, height = run.sim.cap_state(CAP_TOP, CAP_BOTTOM)
     return float(load / run.specimen.area), float(height), float(stiffness)
 
 

@@ -164,6 +164,13 @@ def test_grips_move_rigidly_with_their_caps_and_meet_balls_as_ball_facet(kind):
     shear = np.linalg.norm(force - normal_force[:, None] * normal, axis=1)
     fric = m.family_params[BALL_FACET, laws.FRIC]
     assert np.all(shear <= fric * normal_force * (1 + 1e-9))
+    # The servo's stiffness is the law's: the kn of each active contact of the top cap, its plane's
+    # (pi E r) and its grips' (pi E r_min^2 / (r1 + r2)), summed here from the state.
+    top_plane = s.facet_active.to_numpy()[: m.ball_count, CAP_TOP] == 1
+    top_grip = m.grips.cap[j - m.grip_start] == CAP_TOP
+    expected = math.pi * emod * (r[: m.ball_count][top_plane].sum() + (np.minimum(r[i], r[j]) ** 2 /
+                                                                       (r[i] + r[j]))[top_grip].sum())
+    assert sim.cap_state(CAP_TOP, CAP_BOTTOM)[1] == pytest.approx(expected, rel=1e-12)
     # The caps' loads include their grips: the servo held the consolidation target with them.
     assert abs(stage_list[2].servo.stress - 100e3) < 0.02 * 100e3
     # In a snapshot a grip contact is a contact with its cap (kind 1, index of the cap).

@@ -130,6 +130,18 @@ def test_constants_ball_facet():
     close(r["rr_limit"], RR_FRIC * R2)
 
 
+@pytest.mark.parametrize("r1, r2", [(R1, R2), (R2, R1), (-1.0, R2), (R1, R1)])
+def test_every_law_gives_the_host_the_normal_stiffness_the_device_uses(r1, r2):
+    # The critical time step (host) and the servo (device) take a law's normal stiffness from it.
+    for name, law in laws.LAWS.items():
+        assert isinstance(law, laws.Law) and name == "rrlinear"
+        row = np.zeros(laws.FAMILY_PARAM_COUNT)
+        row[laws.EMOD] = EMOD
+        close(law.normal_stiffness(row, r1, r2), evaluate(r1=r1, r2=r2)["kn"], rel=1e-15)
+        close(law.normal_stiffness(row, r1, r2), math.pi * EMOD * (min(r1, r2) if r1 > 0 else r2) ** 2
+              / ((r1 if r1 > 0 else 0.0) + r2))
+
+
 def test_family_row_selects_parameters():
     # The family index picks the row; the other rows are zero (an emod of 0 would give kn = 0).
     r = evaluate(family=2)

@@ -98,7 +98,7 @@ WORKER = textwrap.dedent("""
     sim.step(int(sys.argv[5]))
     out = sim.export_arrays()
     out["facet_loads"] = sim.facet_loads()
-    out["cap_state"] = np.array(sim.cap_state(specimen.CAP_TOP, specimen.CAP_BOTTOM, 4.0e7))
+    out["cap_state"] = np.array(sim.cap_state(specimen.CAP_TOP, specimen.CAP_BOTTOM))
     np.savez(sys.argv[4], **out)
 """)
 
