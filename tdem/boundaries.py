@@ -25,6 +25,7 @@ with servo.integral_time T_i > 0 the error gains the integral term
 (1 / T_i) * integral of (sigma_target - sigma) dt.
 """
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -205,8 +206,10 @@ def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: V2,
         load[f] = total
 
 
-def _cap_state_kernel(law_key: str):
-    """cap_state for one law key (the ball-facet law closed over: a compute graph takes no templates)."""
+@functools.cache
+def cap_state_kernel(law_key: str):
+    """The cap_state kernel of a law key, built once per process (the ball-facet law closed over: a
+    compute graph takes no templates)."""
     law = laws.family_laws(law_key)[BALL_FACET]
 
     @ti.kernel
@@ -434,8 +437,9 @@ class CapGrips:
         motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
 
 
-def _grip_loads_kernel(law_key: str):
-    """grip_loads for one law key (the ball-facet law closed over, as in _cap_state_kernel)."""
+@functools.cache
+def grip_loads_kernel(law_key: str):
+    """The grip_loads kernel of a law key, built once per process (as cap_state_kernel)."""
     law = laws.family_laws(law_key)[BALL_FACET]
 
     @ti.kernel
@@ -463,23 +467,6 @@ def _grip_loads_kernel(law_key: str):
             load[f, 1] = vec3(stiffness, contacts, 0.0)
 
     return grip_loads
-
-
-_KERNELS: dict = {}
-
-
-def cap_state_kernel(law_key: str):
-    """The cap_state kernel of a law key, built once per process."""
-    if ("cap_state", law_key) not in _KERNELS:
-        _KERNELS[("cap_state", law_key)] = _cap_state_kernel(law_key)
-    return _KERNELS[("cap_state", law_key)]
-
-
-def grip_loads_kernel(law_key: str):
-    """The grip_loads kernel of a law key, built once per process."""
-    if ("grip_loads", law_key) not in _KERNELS:
-        _KERNELS[("grip_loads", law_key)] = _grip_loads_kernel(law_key)
-    return _KERNELS[("grip_loads", law_key)]
 
 
 def servo_velocity(target_stress: float, stress: float, area: float, stiffness: float, *, gain: float,
