@@ -13,6 +13,7 @@ speed), never more than MAX_CHECK_INTERVAL.
 """
 
 
+import functools
 import math
 
 import numpy as np
@@ -30,9 +31,11 @@ MAX_CHECK_INTERVAL = 20
 vec3 = ti.math.vec3
 
 
-def _step_kernel(law_key: str, ring_kind: int):
-    """The step kernel for one law key and ring kind (compile-time choices closed over, not template
-    arguments: a compute graph takes only ndarrays and scalars)."""
+@functools.cache
+def step_kernel(law_key: str, ring_kind: int):
+    """The step kernel of a law key (tdem.laws.family_laws) and a ring kind (boundaries.RING_KINDS),
+    built once per process (compile-time choices closed over, not template arguments: a compute
+    graph takes only ndarrays and scalars)."""
 
     @ti.kernel
     def step_kernel(pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2,
@@ -80,18 +83,6 @@ def _step_kernel(law_key: str, ring_kind: int):
     return step_kernel
 
 
-_STEP_KERNELS: dict = {}
-
-
-def step_kernel(law_key: str, ring_kind: int):
-    """The step kernel of a law key (tdem.laws.family_laws) and a ring kind (boundaries.RING_KINDS),
-    built once per process."""
-    key = (law_key, ring_kind)
-    if key not in _STEP_KERNELS:
-        _STEP_KERNELS[key] = _step_kernel(law_key, ring_kind)
-    return _STEP_KERNELS[key]
-
-
 class StepGraphs:
     """The step kernel as compute graphs of 1, 2, 4, ... up to MAX_CHECK_INTERVAL launches
     (tdem.launch: a direct launch spends 10-20 us of Python on each of its ~35 arguments here).
@@ -113,7 +104,10 @@ class StepGraphs:
             steps -= size
 
 
-_STEP_GRAPHS: dict = {}
+@functools.cache
+def step_graphs(law_key: str, ring_kind: int) -> StepGraphs:
+    """The StepGraphs of step_kernel(law_key, ring_kind), built once per process."""
+    return StepGraphs(step_kernel(law_key, ring_kind))
 
 
 class Simulation:
@@ -175,10 +169,7 @@ class Simulation:
         return step_kernel(self.model.law_key, self.state.rings.kind)
 
     def _graphs(self) -> StepGraphs:
-        key = (self.model.law_key, self.state.rings.kind)
-        if key not in _STEP_GRAPHS:
-            _STEP_GRAPHS[key] = StepGraphs(self._kernel())
-        return _STEP_GRAPHS[key]
+        return step_graphs(self.model.law_key, self.state.rings.kind)
 
     def _step_args(self) -> tuple:
         """The step kernel's arguments: model, state and control unpacked (the thin launcher's one list)."""
