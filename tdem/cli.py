@@ -521,9 +521,9 @@ def _render(args: argparse.Namespace) -> int:
     _check_render_input(run_dir / "results.h5")
     check_writable(run_dir / "frames")
     from . import runtime
-    from .viz.frames import VIEWS, render_run
+    from .viz.frames import render_run
 
-    views = VIEWS if not args.view or "all" in args.view else tuple(dict.fromkeys(args.view))
+    views = FRAME_VIEWS if not args.view or "all" in args.view else tuple(dict.fromkeys(args.view))
     color_range = tuple(parse_range("render --color-range", args.color_range)) if args.color_range else None
     force_range = tuple(parse_range("render --force-range", args.force_range)) if args.force_range else None
     runtime.init("cpu")

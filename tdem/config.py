@@ -309,7 +309,8 @@ class VizConfig:
     rerun: str = _f("none", choices=RERUN_MODES,
                     doc="save: DIR/tdem.rrd; serve: gRPC on 127.0.0.1 (+ file); connect: to rerun_url (+ file)")
     rerun_url: str = _f("", doc="viewer URL for rerun = connect, e.g. rerun+http://127.0.0.1:9876/proxy")
-    rerun_port: int = _f(RERUN_SERVE_PORT, min=1, max=65535, doc="port for rerun = serve (not 9876, the viewer's own default)")
+    rerun_port: int = _f(RERUN_SERVE_PORT, min=1, max=65535,
+                         doc="port for rerun = serve (not 9876, the viewer's own default)")
     serve_linger: float = _f(600.0, min=0.0, doc="rerun = serve: seconds the server stays up after the run "
                                                  "(Ctrl-C ends it sooner); 0 = stop with the run [s]")
     log_every: int = _f(1000, gt=0, doc="steps between rerun logs of the 3-D scene and roses (the series are "

@@ -269,7 +269,7 @@ def test_serve_binds_localhost_off_the_viewer_port_and_a_client_of_the_printed_u
     import sys
     from pathlib import Path
 
-    from tdem.viz.rerun_log import SERVE_PORT
+    from tdem.config import RERUN_SERVE_PORT as SERVE_PORT
 
     assert SERVE_PORT != 9876  # the viewer's own default: `rerun URL` would hand the stream to itself
     port = free_port()

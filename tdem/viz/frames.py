@@ -19,7 +19,6 @@ from tdem import analysis
 from tdem.config import FRAME_VIEWS
 from tdem.viz.frame import Frame
 
-VIEWS = FRAME_VIEWS
 SLICE_HALF_WIDTH = 0.002  # [m] the paper's Fig. 11 slab, y = -2 to 2 mm
 
 
@@ -195,12 +194,12 @@ class FrameWriter:
     """
 
     def __init__(self, out_dir: str | Path, every: int = 1, resolution: tuple[int, int] = (1280, 720),
-                 views: Sequence[str] = VIEWS, *, camera=None, color_by: str = "displacement",
+                 views: Sequence[str] = FRAME_VIEWS, *, camera=None, color_by: str = "displacement",
                  color_range: tuple[float, float] | None = None, force_range: tuple[float, float] | None = None,
                  forces: str = "above_mean", height: float | None = None):
-        unknown = set(views) - set(VIEWS)
+        unknown = set(views) - set(FRAME_VIEWS)
         if unknown:
-            raise ValueError(f"unknown views {sorted(unknown)}; choose from {VIEWS}")
+            raise ValueError(f"unknown views {sorted(unknown)}; choose from {FRAME_VIEWS}")
         if every < 1:
             raise ValueError(f"every must be >= 1, got {every}")
         self.out_dir = Path(out_dir)
@@ -376,7 +375,7 @@ def value_ranges(results_path: str | Path, color_by: str) -> tuple[tuple[float, 
     return (low, top if top > low else low + 1e-12), (0.0, force if force > 0 else 1.0)
 
 
-def render_run(run_dir: str | Path, *, views: Sequence[str] = VIEWS, resolution: tuple[int, int] = (1280, 720),
+def render_run(run_dir: str | Path, *, views: Sequence[str] = FRAME_VIEWS, resolution: tuple[int, int] = (1280, 720),
                animate: bool = True, fps: float = 10.0, color_by: str = "displacement",
                color_range: tuple[float, float] | None = None, forces: str = "above_mean",
                force_range: tuple[float, float] | None = None) -> RenderOutput:

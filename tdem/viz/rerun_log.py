@@ -35,10 +35,7 @@ from tdem.viz.frame import Frame, cap_plates, ring_outlines
 from tdem.viz.render import Camera, colormap
 
 MODES = RERUN_MODES[1:]  # "none" is no logger
-COLOR_BY = LIVE_COLORS
-FORCES = FORCE_SELECTIONS
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a viewer started with `rerun` listens
-SERVE_PORT = RERUN_SERVE_PORT  # `serve` default
 
 # The series, grouped by unit into one plot each: (entity folder, view title, [(name, label, scale)]).
 # `scale` turns the stored SI value into the plotted unit.
@@ -147,7 +144,7 @@ class RerunLogger:
         mode: the mode in effect ("save" after a failed "connect").
     """
 
-    def __init__(self, run_dir: str | Path, *, mode: str = "save", url: str | None = None, port: int = SERVE_PORT,
+    def __init__(self, run_dir: str | Path, *, mode: str = "save", url: str | None = None, port: int = RERUN_SERVE_PORT,
                  color_by: str = "displacement", forces: str = "all", specimen_radius: float | None = None,
                  specimen_height: float | None = None, connect_timeout_s: float = 1.0,
                  recording_id: str | None = None, application_id: str = "tdem", filename: str = "tdem.rrd",
@@ -158,10 +155,10 @@ class RerunLogger:
 
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if color_by not in COLOR_BY:
-            raise ValueError(f"color_by must be one of {COLOR_BY}, got {color_by!r}")
-        if forces not in FORCES:
-            raise ValueError(f"forces must be one of {FORCES}, got {forces!r}")
+        if color_by not in LIVE_COLORS:
+            raise ValueError(f"color_by must be one of {LIVE_COLORS}, got {color_by!r}")
+        if forces not in FORCE_SELECTIONS:
+            raise ValueError(f"forces must be one of {FORCE_SELECTIONS}, got {forces!r}")
         self._rr = rr
         self.color_by = color_by
         self.forces = forces
