@@ -76,7 +76,7 @@ def test_integral_is_not_wound_up_at_the_velocity_limit():
     # 20 kPa / (G S) = 4 Pa s, which over T_i is 2 kPa: 1.3 % of the start error.
     assert min(errors) > -0.02 * start
     # The same travel with the sum taken at the limit too (what conditional integration avoids):
-    z, stress_error, total = 0.0, start, 0.0
+    stress_error, total = start, 0.0
     worst = 0.0
     for _ in range(3000):
         total += stress_error * cfg.every * DT
