@@ -83,33 +83,30 @@ def main() -> None:
     I1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     I2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 
+    @ti.func
+    def ball(i, pv: ti.template(), ps: ti.template(), st: ti.template(), si: ti.template(), sv: ti.template(),
+             out: ti.template(), per):
+        """Ball i's listed partners: the one body both kernels run (ndarrays or fields, as passed)."""
+        xi, vi, wi, ri = pv[0, i], pv[1, i], pv[2, i], ps[0, i]
+        total_force, total_torque = vec3(0.0), vec3(0.0)
+        for k in range(st[i], st[i] + per):
+            j = si[k, 0]
+            f, s, r, t = law(xi, vi, wi, pv[0, j], pv[1, j], pv[2, j], ri, ps[0, j], sv[k, 0], sv[k, 1])
+            sv[k, 0], sv[k, 1], sv[k, 2], sv[k, 3] = s, r, f, t
+            si[k, 1] = 1
+            total_force -= f
+            total_torque -= t
+        out[i, 0], out[i, 1] = total_force, total_torque
+
     @ti.kernel
     def over_ndarrays(pv: V2, ps: F2, st: I1, si: I2, sv: V2, out: V2, n: ti.i32, per: ti.i32):
         for i in range(n):
-            xi, vi, wi, ri = pv[0, i], pv[1, i], pv[2, i], ps[0, i]
-            total_force, total_torque = vec3(0.0), vec3(0.0)
-            for k in range(st[i], st[i] + per):
-                j = si[k, 0]
-                f, s, r, t = law(xi, vi, wi, pv[0, j], pv[1, j], pv[2, j], ri, ps[0, j], sv[k, 0], sv[k, 1])
-                sv[k, 0], sv[k, 1], sv[k, 2], sv[k, 3] = s, r, f, t
-                si[k, 1] = 1
-                total_force -= f
-                total_torque -= t
-            out[i, 0], out[i, 1] = total_force, total_torque
+            ball(i, pv, ps, st, si, sv, out, per)
 
     @ti.kernel
     def over_fields(n: ti.i32, per: ti.i32):
         for i in range(n):
-            xi, vi, wi, ri = fpv[0, i], fpv[1, i], fpv[2, i], fps[0, i]
-            total_force, total_torque = vec3(0.0), vec3(0.0)
-            for k in range(fst[i], fst[i] + per):
-                j = fsi[k, 0]
-                f, s, r, t = law(xi, vi, wi, fpv[0, j], fpv[1, j], fpv[2, j], ri, fps[0, j], fsv[k, 0], fsv[k, 1])
-                fsv[k, 0], fsv[k, 1], fsv[k, 2], fsv[k, 3] = s, r, f, t
-                fsi[k, 1] = 1
-                total_force -= f
-                total_torque -= t
-            fout[i, 0], fout[i, 1] = total_force, total_torque
+            ball(i, fpv, fps, fst, fsi, fsv, fout, per)
 
     over_ndarrays(pv, ps, st, si, sv, out, n, per)  # compile both
     over_fields(n, per)
