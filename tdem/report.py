@@ -270,6 +270,43 @@ def dilation_onset(shear_strain, volumetric_strain) -> tuple[float | None, float
     return (None if still_contracting else float(np.asarray(shear_strain)[i])), float(ev[i]), i
 
 
+# How close to its largest contraction eps_v counts as "at the turn": the turn is the top of a
+# maximum that is often flat, so the strain at the largest value alone moves by percents of shear
+# between two specimens of one preparation (README, the paper case: 19.1 and 22.9 %).
+PLATEAU_FRACTION = 0.05
+
+
+def contraction_plateau(shear_strain, volumetric_strain,
+                        fraction: float = PLATEAU_FRACTION) -> tuple[float, float | None] | None:
+    """The shear strains [-] between which eps_v stays within ``fraction`` of its largest
+    contraction: (first, last) of the run of records around the largest value with
+    eps_v >= (1 - fraction) max, each end interpolated linearly to where eps_v crosses that level
+    (the last is None while the specimen is still within it at the last record). None when there
+    is no contraction (the largest eps_v is not positive, or all NaN)."""
+    gamma = np.asarray(shear_strain, dtype=np.float64)
+    ev = np.asarray(volumetric_strain, dtype=np.float64)
+    if not np.isfinite(ev).any() or np.nanmax(ev) <= 0.0:
+        return None
+    i = int(np.nanargmax(ev))
+    level = (1.0 - fraction) * ev[i]
+    inside = np.isfinite(ev) & (ev >= level)
+
+    def crossing(a: int, b: int) -> float:  # a inside the band, b outside: where eps_v = level
+        if not np.isfinite(ev[b]):
+            return float(gamma[a])
+        return float(gamma[a] + (level - ev[a]) / (ev[b] - ev[a]) * (gamma[b] - gamma[a]))
+
+    lo = i
+    while lo > 0 and inside[lo - 1]:
+        lo -= 1
+    hi = i
+    while hi < len(ev) - 1 and inside[hi + 1]:
+        hi += 1
+    first = crossing(lo, lo - 1) if lo > 0 else float(gamma[lo])
+    last = crossing(hi, hi + 1) if hi < len(ev) - 1 else None
+    return first, last
+
+
 def values_at(shear_strain, columns: dict[str, np.ndarray], strains) -> list[dict]:
     """Columns linearly interpolated in shear strain at each chosen strain.
 
@@ -346,7 +383,7 @@ def summarize(run: RunData, at=DEFAULT_AT) -> dict:
         "stage_steps": stage_steps,
         "shear": None,
         "peak_stress_ratio": None, "peak_strain": None, "peak_at_last_record": None,
-        "dilation_onset_strain": None, "max_contraction": None,
+        "dilation_onset_strain": None, "max_contraction": None, "contraction_plateau": None,
         "final_shear_strain": None,
         "vertical_stress_in_shear": None,
         "after_consolidation": after_consolidation(run),
@@ -375,6 +412,8 @@ def summarize(run: RunData, at=DEFAULT_AT) -> dict:
     onset = dilation_onset(gamma, curve.get("volumetric_strain", np.full_like(gamma, np.nan)))
     if onset is not None:
         summary["dilation_onset_strain"], summary["max_contraction"], _ = onset
+        plateau = contraction_plateau(gamma, curve["volumetric_strain"])
+        summary["contraction_plateau"] = None if plateau is None else list(plateau)
         if onset[0] is None:
             notes.append("still contracting at the last record: no contraction-to-dilation strain yet")
         elif onset[2] == 0:
@@ -398,6 +437,15 @@ def summarize(run: RunData, at=DEFAULT_AT) -> dict:
 
 def _pct(value, digits=1) -> str:
     return "-" if value is None else f"{100 * value:.{digits}f} %"
+
+
+def _plateau(plateau) -> str:
+    """'from 18.1 to 27.0 %', or 'from 18.1 % to the last record' while it lasts."""
+    if plateau is None:
+        return "-"
+    first, last = plateau
+    return (f"from {100 * first:.1f} % to the last record" if last is None
+            else f"from {100 * first:.1f} to {_pct(last)}")
 
 
 def _num(value, fmt=".3f") -> str:
@@ -425,6 +473,7 @@ def summary_markdown(summary: dict) -> str:
          f"{_pct(paper['dilation_onset_strain']['dem'], 0)} / {_pct(paper['dilation_onset_strain']['test'], 0)}"
          if paper else None),
         ("maximum contraction eps_v", _pct(summary["max_contraction"], 2), None),
+        (f"eps_v within {100 * PLATEAU_FRACTION:g} % of its maximum", _plateau(summary["contraction_plateau"]), None),
         ("vertical stress in shear [kPa]",
          "-" if not summary["vertical_stress_in_shear"] else
          "{:.1f} .. {:.1f}".format(*(v / 1e3 for v in summary["vertical_stress_in_shear"])),
@@ -466,8 +515,10 @@ def summary_text(summary: dict) -> str:
                      f"{_pct(summary['peak_strain'])}")
     if summary["max_contraction"] is not None:
         onset = summary["dilation_onset_strain"]
+        plateau = summary["contraction_plateau"]
         lines.append(f"contraction -> dilation at shear strain {_pct(onset) if onset is not None else 'not yet'}"
-                     f" (max contraction {_pct(summary['max_contraction'], 2)})")
+                     f" (max contraction {_pct(summary['max_contraction'], 2)}"
+                     + (f"; within {100 * PLATEAU_FRACTION:g} % of it {_plateau(plateau)}" if plateau else "") + ")")
     if summary["vertical_stress_in_shear"]:
         lo, hi = summary["vertical_stress_in_shear"]
         lines.append(f"vertical stress in shear: {lo / 1e3:.1f}..{hi / 1e3:.1f} kPa")

@@ -66,6 +66,32 @@ def test_values_at_chosen_strains_interpolate_and_flag_strains_not_reached(tmp_p
                          "max_contraction", "at"}
 
 
+def test_contraction_plateau_of_the_closed_form_curve(tmp_path):
+    # eps_v = C g (2 G_TURN - g) is within a fraction f of its maximum C G_TURN^2 for
+    # |g - G_TURN| <= G_TURN sqrt(f). Between records the chord lies below the parabola by at most
+    # h^2/8 |eps_v''| = C h^2 / 4 (which narrows the band), and the recorded maximum that sets the
+    # level is below the true one by at most C h^2 / 4 (which widens it); the slope at the ends is
+    # at least 2 C (G_TURN sqrt(f) - h), so each end is within h^2 / (8 (G_TURN sqrt(f) - h)).
+    write_run(tmp_path)
+    summary = report.summarize(report.read_run(tmp_path))
+    f = report.PLATEAU_FRACTION
+    true_first, true_last = G_TURN * (1 - math.sqrt(f)), G_TURN * (1 + math.sqrt(f))
+    bound = H_STEP**2 / (8 * (G_TURN * math.sqrt(f) - H_STEP))
+    first, last = summary["contraction_plateau"]
+    assert abs(first - true_first) <= bound and abs(last - true_last) <= bound
+    text = report.summary_text(summary)
+    assert f"within {100 * f:g} % of it from {100 * first:.1f} to {100 * last:.1f} %" in text
+
+
+def test_contraction_plateau_open_at_the_end_and_absent_without_contraction():
+    gamma = np.linspace(0.0, 0.1, 21)
+    # Still rising at the end: the band starts where 0.01 g reaches 0.95 of 0.001 and stays open.
+    first, last = report.contraction_plateau(gamma, 0.01 * gamma, fraction=0.05)
+    assert first == pytest.approx(0.095, abs=1e-12) and last is None  # linear: interpolation is exact
+    assert report.contraction_plateau(gamma, -0.01 * gamma) is None  # dilates from the start
+    assert report.contraction_plateau(gamma, np.full_like(gamma, np.nan)) is None
+
+
 def test_values_at_first_crossing_of_a_path_that_turns_back():
     gamma = np.array([0.0, 0.1, 0.2, 0.1, 0.0])
     value = np.array([0.0, 1.0, 2.0, 10.0, 20.0])
