@@ -19,7 +19,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from . import analysis  # noqa: E402
-from .report import PAPER, SNAPSHOT_MATCH, RunData, shear_curve  # noqa: E402
+from .report import PAPER, PLATEAU_FRACTION, SNAPSHOT_MATCH, RunData, shear_curve  # noqa: E402
 
 DPI = 150
 SIZES = {  # [in]; at DPI 150 e.g. stress_strain.png is 1200 x 1050 px
@@ -96,6 +96,11 @@ def _stress_strain(run: RunData, curve, summary, out: Path) -> Path:
         bottom.plot(100 * onset, 100 * summary["max_contraction"], "v", ms=10, color="C3",
                     label=f"contraction to dilation at {100 * onset:.1f} %")
         top.axvline(100 * onset, color="C3", lw=0.8, ls=":")
+    if summary["contraction_plateau"] is not None:
+        first, last = summary["contraction_plateau"]
+        last = summary["final_shear_strain"] if last is None else last
+        bottom.axvspan(100 * first, 100 * last, color="C3", alpha=0.12, lw=0,
+                       label=f"eps_v within {100 * PLATEAU_FRACTION:g} % of its maximum")
     if run.is_paper_case:
         p = PAPER["peak_stress_ratio"]
         top.axhline(p["dem"], color=PAPER_COLOR, ls="--", lw=1, label=f"paper peak, DEM {p['dem']}")

@@ -628,10 +628,11 @@ def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT, reference=None) -> 
     table = [{"label": label, **s} for label, s in zip(labels, summaries)]
     (out / "compare.json").write_text(json.dumps(_json_safe(table), indent=2, allow_nan=False) + "\n")
     lines = ["# tdem report --compare", "", "| run | label | peak tau/sigma_v | at strain | contraction to dilation "
-             "| max contraction |", "|---|---|---|---|---|---|"]
+             f"| max contraction | eps_v within {100 * PLATEAU_FRACTION:g} % of it |", "|---|---|---|---|---|---|---|"]
     for label, s in zip(labels, summaries):
         lines.append(f"| {s['run']} | {label} | {_num(s['peak_stress_ratio'])} | {_pct(s['peak_strain'])} | "
-                     f"{_pct(s['dilation_onset_strain'])} | {_pct(s['max_contraction'], 2)} |")
+                     f"{_pct(s['dilation_onset_strain'])} | {_pct(s['max_contraction'], 2)} | "
+                     f"{_plateau(s['contraction_plateau'])} |")
     (out / "compare.md").write_text("\n".join(lines) + "\n")
     written += [out / "compare.json", out / "compare.md"]
     for label, s in zip(labels, summaries):
