@@ -537,7 +537,8 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
             stages.run_stages(run, stage_list, monitor=checkpointer, resume=resume)
         except stages.RunFailed as err:
             print(f"tdem: run failed: {err}", file=sys.stderr)
-            print(f"tdem: results up to the failure are in {out / rundir.RESULTS_NAME}", file=sys.stderr)
+            kept = " and a snapshot of the failed state" if _snapshot_failure(run, err) else ""
+            print(f"tdem: results up to the failure{kept} are in {out / rundir.RESULTS_NAME}", file=sys.stderr)
             outcome = Outcome(1)
         except Interrupted as stop:
             stage = names[run.stage_index] if run.stage_index < len(names) else "-"
@@ -566,6 +567,20 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
         sink.close()
         outcome.hung_sinks |= bool(getattr(sink, "hung", False))
     return outcome
+
+
+def _snapshot_failure(run: stages.Run, err: stages.RunFailed) -> bool:
+    """A snapshot of the state a run failed in (attribute ``failure``: the message), so that
+    `tdem render` and the viewers show what went wrong; none for a state that is not finite.
+    Returns whether one was written."""
+    from . import stages
+
+    snapshots = [sink for sink in run.sinks if hasattr(sink, "snapshot_now")]
+    if not snapshots or stages.check_state(run.sim) is not None:
+        return False
+    for sink in snapshots:
+        sink.snapshot_now(run, run.stage_index, failure=str(err))
+    return True
 
 
 def _from_source(config: Config, options: Options):

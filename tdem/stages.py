@@ -263,6 +263,8 @@ def run_stages(run: Run, stages: list, *, monitor: Monitor | None = None, resume
         while not finished:
             taken = sim.state.step - start
             if taken >= stage.budget:
+                if run.last_record_step != sim.state.step:
+                    _record(run, index)  # the series ends at the failure, as for the other causes
                 status = stage.progress(run)
                 raise RunFailed(stage.name, sim.state.step,
                                 f"stop condition not reached within its budget of {stage.budget} steps "

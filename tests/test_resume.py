@@ -251,13 +251,22 @@ def test_stage_guards_fail_early_naming_their_numbers(reference, tmp_path, capsy
     assert code == 1
     assert "stage 'settle' failed" in err and "not improved by 5% on its best (unbalanced_ratio" in err
     assert "over the last 2000 steps" in err and "below 1e-12" in err
+    assert "and a snapshot of the failed state are in" in err
     with h5py.File(tmp_path / "stall" / "results.h5", "r") as f:
-        assert int(f["series/step"][-1]) < 1400 + 20000
+        last = int(f["series/step"][-1])
+        assert last < 1400 + 20000
+        # The failed state is kept as a snapshot at the failure's step, naming the cause.
+        failed = f[f"snapshots/{last}"]
+        assert "not improved by 5%" in failed.attrs["failure"] and failed.attrs["stage"] == "settle"
+        assert failed["position"].shape == f[f"snapshots/{min(f['snapshots'], key=int)}/position"].shape
     # A consolidation out of budget names its target.
     code = cli.main(["run", str(cfg), "--out", str(tmp_path / "budget"), "--from", str(ref), "--stage", "settle",
                      "--set", "stages.2.max_steps=300"])
     err = capsys.readouterr().err
     assert code == 1 and "budget of 300 steps" in err and "target 50 kPa" in err
+    with h5py.File(tmp_path / "budget" / "results.h5", "r") as f:  # the series ends at the failure too
+        last = int(f["series/step"][-1])
+        assert "budget of 300 steps" in f[f"snapshots/{last}"].attrs["failure"]
     # The reference run, with the default windows, passed all its stages: the safe neighbour.
     with h5py.File(ref / "results.h5", "r") as f:
         assert len(f["series"].attrs["stage_steps"]) == 4
