@@ -79,13 +79,20 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     radius = 0.5 * spec.diameter
     grip = cap_grips(config, radius, rng_seed=config.simulation.seed)
     target_radius = ball_radii(config, rng, grip.solid_volume if grip is not None else 0.0)
-    rings = ring_stack(radius, spec.ring_cover * spec.mould_height, height=ring_cfg.height, thickness=ring_cfg.thickness,
-                       density=ring_cfg.density, pebble_radius=ring_cfg.pebble_radius,
-                       pebble_spacing=ring_cfg.pebble_spacing, smooth=ring_cfg.kind == "smooth")
     # Keep the balls a pebble-free margin away from the ring face and caps (and their grips).
     margin = 0.02 * float(target_radius.min())
     low, high = (grip.thickness[CAP_BOTTOM], grip.thickness[CAP_TOP]) if grip is not None else (0.0, 0.0)
-    mould = generate.Cylinder(radius - margin, margin + low, spec.mould_height - margin - high)
+    # Grips held behind the planes while the balls grow (glued caps: stages.hold_planes_before_grips)
+    # would take both grip layers from the mould the balls fill (on the paper case a quarter of it:
+    # overlaps of 0.8 of a radius at 0.7-1.4 MPa on the top cap): the top cap starts higher by them,
+    # so the balls grow between the held planes in the mould's own height, and the ring stack
+    # covers what it would cover without them.
+    held = low + high if grip is not None and grip.held_while_expanding else 0.0
+    top = spec.mould_height + held
+    rings = ring_stack(radius, spec.ring_cover * spec.mould_height + held, height=ring_cfg.height,
+                       thickness=ring_cfg.thickness, density=ring_cfg.density, pebble_radius=ring_cfg.pebble_radius,
+                       pebble_spacing=ring_cfg.pebble_spacing, smooth=ring_cfg.kind == "smooth")
+    mould = generate.Cylinder(radius - margin, margin + low, top - margin - high)
     scale = generate.initial_scale(target_radius, mould)
     position = generate.place_on_lattice(target_radius, mould, scale, rng)
 
@@ -99,7 +106,7 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     pebbles = np.zeros((len(rings.pebble_ring), 3))
     pebbles[:] = rings.pebble_offset
     pebbles[:, 2] += rings.z_center[rings.pebble_ring]
-    points = np.vstack([[[0.0, 0.0, 0.0], [0.0, 0.0, spec.mould_height]],
+    points = np.vstack([[[0.0, 0.0, 0.0], [0.0, 0.0, top]],
                         np.array([f.point for f in config.facets]).reshape(-1, 3)])
     grip_position = points[grip.cap] + grip.offset if grip is not None else np.zeros((0, 3))
     all_position = np.vstack([position, pebbles, grip_position])

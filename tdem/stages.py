@@ -308,9 +308,11 @@ def escaped(run: Run) -> str | None:
         text = f"{count} balls left the specimen (first: ball {first} at {np.round(x[first] * 1e3, 3).tolist()} mm)"
         stack_top = rings.count * rings.height
         if x[first, 2] > stack_top:
+            held = (f" plus both grip layers, {1e3 * float(sim.model.grips.thickness.sum()):.2f} mm"
+                    if seats_grips(sim) else "")
             text += (f", above the ring stack (its top at {stack_top * 1e3:.2f} mm): the packing grew taller than "
                      f"the stack; raise specimen.ring_cover (now {run.config.specimen.ring_cover:g} x the mould "
-                     f"height)")
+                     f"height{held})")
         return text
     return None
 
@@ -515,6 +517,10 @@ class GenerateStage(Stage):
             self.phase = DONE
             return
         hold_planes_before_grips(run.sim, hold=False)
+        # The servo's error integral belongs to the held planes: carried over, the expansion's
+        # excess stress (hundreds of kPa on the paper case) would hold the released cap up, away
+        # from the grips it must seat, for as long as it took to sum.
+        self.servo.integral = 0.0
         self.phase = SEAT
         self.loop_start = run.sim.state.step
         self.ratio = math.inf

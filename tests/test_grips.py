@@ -74,6 +74,35 @@ GRIPPED = gripped_toml(GRIPPED_GENERATE, scenes.settle_stage(),
                        scenes.shear_stage(strain_rate=2.0, target_strain=0.01))
 
 
+@pytest.mark.parametrize("kind", ["glued", "ridges"])
+def test_balls_grow_in_the_mould_height_whatever_the_grips(kind):
+    # Glued caps' planes stand in front of their grips while the balls grow: the top cap starts
+    # higher by both grip layers, so the held planes are the mould height apart, the ring stack
+    # covers the same height above the held bottom plane as it would without grips, and the
+    # release puts each plane back on its face and begins the servo's error integral anew (the
+    # expansion's excess stress summed before it would hold the cap off the grips it must seat).
+    cfg = config.load_text(GRIPPED, (f"caps.kind={kind}",))
+    sim, spec = specimen.build_specimen(cfg)
+    grip = sim.model.grips
+    held = float(grip.thickness[CAP_BOTTOM] + grip.thickness[CAP_TOP]) if kind == "glued" else 0.0
+    faces = sim.state.facet_point.to_numpy()[:2, 2].copy()
+    assert faces[CAP_TOP] - faces[CAP_BOTTOM] == pytest.approx(spec.mould_height + held, rel=1e-12)
+    cover = cfg.specimen.ring_cover * spec.mould_height + held
+    assert spec.rings.count == math.ceil(cover / spec.rings.height - 1e-9)
+    stage_list = stages.build_stages(cfg)
+    run = stages.Run(sim=sim, sinks=[], stage_names=tuple(s.name for s in stage_list), config=cfg, specimen=spec)
+    run.stages = stage_list
+    generate = stage_list[0]
+    generate.setup(run)
+    planes = sim.state.facet_point.to_numpy()[:2, 2]
+    assert planes[CAP_TOP] - planes[CAP_BOTTOM] == pytest.approx(spec.mould_height, rel=1e-12)
+    generate.servo.integral = -3.0  # [Pa s]: wound up by an expansion above the servo's stress
+    generate._packed(run)
+    np.testing.assert_allclose(sim.state.facet_point.to_numpy()[:2, 2], faces, rtol=0, atol=1e-15)
+    assert generate.phase == (stages.SEAT if kind == "glued" else stages.DONE)
+    assert generate.servo.integral == (0.0 if kind == "glued" else -3.0)
+
+
 class GripLog:
     """At every record: how far each grip is from its cap point + offset, and where the caps are."""
 
