@@ -282,6 +282,8 @@ def test_the_title_holds_stage_strain_stress_ratio_and_vertical_stress():
     assert "sigma_v = 199.8 kPa" in title and "step 1234" in title
     before = frame_title(dataclasses.replace(frame, stage="consolidate"))
     assert "gamma" not in before and "sigma_v = 199.8 kPa" in before
+    assert "failed" not in title and title + "   the run failed here" == frame_title(
+        dataclasses.replace(frame, failed=True))
 
 
 def colour_bar_column(image):
@@ -483,6 +485,14 @@ def test_frame_from_snapshot_reads_the_grips(tmp_path):
     assert flat.grip_count == 0
     np.testing.assert_array_equal(gripped.grip_position, grips)
     assert gripped.grip_radius.tolist() == [0.0008, 0.0008]
+
+
+def test_frame_from_snapshot_marks_the_state_a_run_failed_in(tmp_path):
+    write_results(tmp_path / "results.h5")
+    with h5py.File(tmp_path / "results.h5", "a") as h5:
+        h5["snapshots/100"].attrs["failure"] = "stage 'shear' failed at step 100: ..."
+        before, failed = frame_from_snapshot(h5, 0), frame_from_snapshot(h5, 100)
+    assert not before.failed and failed.failed
 
 
 def render_cli(run_dir, *flags) -> int:

@@ -52,6 +52,7 @@ class Frame:
         grip_position: (G, 3) float64, centres of the caps' grips (glued balls or ridge pebbles,
             `[caps] kind`), which move rigidly with their cap; G = 0 for flat caps [m].
         grip_radius: (G,) float64, grip radii [m].
+        failed: the state the run failed in (its snapshot has the attribute ``failure``).
     """
 
     step: int
@@ -75,6 +76,7 @@ class Frame:
     rose_density: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     grip_position: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     grip_radius: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    failed: bool = False
 
     def __post_init__(self):
         # Frozen: normalise through object.__setattr__ so every sink can rely on dtype and shape.

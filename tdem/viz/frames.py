@@ -115,6 +115,7 @@ def frame_from_snapshot(h5, step: int) -> Frame:
         scalars=_series_scalars(h5, step),
         rose_bin_deg=bin_deg, rose_mean_force=mean_force, rose_density=density,
         grip_position=_dataset(group, "grip_position", (3,)), grip_radius=_dataset(group, "grip_radius", ()),
+        failed="failure" in attrs,
     )
 
 

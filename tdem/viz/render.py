@@ -875,7 +875,8 @@ def _data_range(values: np.ndarray) -> tuple[float, float]:
 
 
 def frame_title(frame: Frame) -> str:
-    """Stage, then (from the frame's /series values) shear strain, tau/sigma_v and sigma_v, step and time."""
+    """Stage, then (from the frame's /series values) shear strain, tau/sigma_v and sigma_v, step and time
+    (and "the run failed here" on a failed run's last snapshot)."""
     v = frame.scalars
     parts = [frame.stage]
     if "shear_strain" in v and frame.stage == "shear":
@@ -885,6 +886,8 @@ def frame_title(frame: Frame) -> str:
     if "vertical_stress" in v:
         parts.append(f"sigma_v = {v['vertical_stress'] / 1e3:.1f} kPa")
     parts.append(f"step {frame.step}   t = {frame.time:.4g} s")
+    if frame.failed:
+        parts.append("the run failed here")
     return "   ".join(parts)
 
 
