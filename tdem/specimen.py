@@ -82,11 +82,9 @@ def build_specimen(config: Config) -> tuple[Simulation, Specimen]:
     # Keep the balls a pebble-free margin away from the ring face and caps (and their grips).
     margin = 0.02 * float(target_radius.min())
     low, high = (grip.thickness[CAP_BOTTOM], grip.thickness[CAP_TOP]) if grip is not None else (0.0, 0.0)
-    # Grips held behind the planes while the balls grow (glued caps: stages.hold_planes_before_grips)
-    # would take both grip layers from the mould the balls fill (on the paper case a quarter of it:
-    # overlaps of 0.8 of a radius at 0.7-1.4 MPa on the top cap): the top cap starts higher by them,
-    # so the balls grow between the held planes in the mould's own height, and the ring stack
-    # covers what it would cover without them.
+    # Glued caps' planes stand in front of their grips while the balls grow
+    # (stages.hold_planes_before_grips): the top cap starts higher by both grip layers, so that the
+    # balls grow in the mould's own height between the held planes; the rings cover as much more.
     held = low + high if grip is not None and grip.held_while_expanding else 0.0
     top = spec.mould_height + held
     rings = ring_stack(radius, spec.ring_cover * spec.mould_height + held, height=ring_cfg.height,
