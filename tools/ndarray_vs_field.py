@@ -47,18 +47,13 @@ def main() -> None:
     scalars = np.stack([np.full(n, 1e-3), np.full(n, 1e-5)])
     slot_ints = np.stack([partner, np.ones(slots, np.int32)], 1)
 
-    pv = ti.Vector.ndarray(3, ti.f64, (3, n))
-    ps = ti.ndarray(ti.f64, (2, n))
-    st = ti.ndarray(ti.i32, n)
-    si = ti.ndarray(ti.i32, (slots, 2))
-    sv = ti.Vector.ndarray(3, ti.f64, (slots, 4))
-    out = ti.Vector.ndarray(3, ti.f64, (n, 2))
-    fpv = ti.Vector.field(3, ti.f64, (3, n))
-    fps = ti.field(ti.f64, (2, n))
-    fst = ti.field(ti.i32, n)
-    fsi = ti.field(ti.i32, (slots, 2))
-    fsv = ti.Vector.field(3, ti.f64, (slots, 4))
-    fout = ti.Vector.field(3, ti.f64, (n, 2))
+    def arrays(vector, scalar):
+        """The same six arrays as ndarrays (ti.Vector.ndarray, ti.ndarray) or fields (ti.Vector.field, ti.field)."""
+        return (vector(3, ti.f64, (3, n)), scalar(ti.f64, (2, n)), scalar(ti.i32, n), scalar(ti.i32, (slots, 2)),
+                vector(3, ti.f64, (slots, 4)), vector(3, ti.f64, (n, 2)))
+
+    pv, ps, st, si, sv, out = arrays(ti.Vector.ndarray, ti.ndarray)
+    fpv, fps, fst, fsi, fsv, fout = arrays(ti.Vector.field, ti.field)
     for nd, fd, values in ((pv, fpv, particles), (ps, fps, scalars), (st, fst, start), (si, fsi, slot_ints)):
         nd.from_numpy(values)
         fd.from_numpy(values)
