@@ -619,15 +619,25 @@ class GenerateStage(Stage):
 
     def fraction(self, run: Run) -> float | None:
         # The expansion increments (a fixed number of cycles each), then one more share for the
-        # relaxation: the max overlap falling to its tolerance, on a log scale.
-        share = 1.0 / (self.config.increments + 1)
-        if self.done_increments < self.config.increments:
+        # relaxation: the max overlap falling to its tolerance, on a log scale; with grips to seat,
+        # one more for the seating: the unbalanced ratio falling to equilibrium_ratio (on the paper
+        # case seating takes two thirds of the stage's steps).
+        increments = self.config.increments
+        share = 1.0 / (increments + 1 + (1 if self.seats else 0))
+        if self.done_increments < increments:
             partial = min(1.0, (run.sim.state.step - self.last_increment) / self.config.cycles)
             return (self.done_increments + partial) * share
+        if self.phase in (SEAT, DONE):
+            if self.phase == SEAT and math.isfinite(self.ratio) and \
+                    not math.isfinite(getattr(self, "first_seat_ratio", math.inf)):
+                self.first_seat_ratio = self.ratio
+            seated = 1.0 if self.phase == DONE else \
+                _log_fraction(getattr(self, "first_seat_ratio", math.inf), self.ratio, self.config.equilibrium_ratio)
+            return min(1.0, (increments + 1 + (seated or 0.0)) * share)
         if math.isfinite(self.overlap) and not math.isfinite(getattr(self, "first_overlap", math.inf)):
             self.first_overlap = self.overlap
         relaxed = _log_fraction(getattr(self, "first_overlap", math.inf), self.overlap, self.config.overlap_tolerance)
-        return 1.0 - share + share * (relaxed or 0.0)
+        return (increments + (relaxed or 0.0)) * share
 
 
 class SettleStage(Stage):

@@ -280,3 +280,44 @@ def test_serve_stays_up_after_the_run_and_a_late_viewer_gets_the_whole_run(tmp_p
     # Every record of the run, the first stage's included, reached the viewer that came after the end.
     assert got.get("steps") == recorded
     assert time.monotonic() - start > 8.0
+
+
+@pytest.mark.parametrize("seats", [False, True])
+def test_the_generate_bar_gives_seating_the_grips_its_own_share(seats):
+    """Generate's fraction: one share per expansion increment, one for the overlaps relaxing and, with
+    grips to seat (glued caps), one for the unbalanced ratio falling to equilibrium_ratio; the bar
+    only reaches 1 when the stage is done, and never goes back."""
+    from tdem.config import GenerateStageConfig
+    from tdem.stages import DONE, EXPAND, SEAT, GenerateStage
+
+    cfg = GenerateStageConfig(increments=4, cycles=100, overlap_tolerance=0.02, equilibrium_ratio=0.01)
+    stage = GenerateStage(cfg)
+    stage.seats, stage.phase, stage.done_increments, stage.last_increment = seats, EXPAND, 0, 0
+    stage.overlap, stage.ratio = math.inf, math.inf
+    run = SimpleNamespace(sim=SimpleNamespace(state=SimpleNamespace(step=0)))
+    shares = 4 + 1 + (1 if seats else 0)
+    seen = []
+
+    def at(step):
+        run.sim.state.step = step
+        seen.append(stage.fraction(run))
+        return seen[-1]
+
+    assert at(50) == pytest.approx(0.5 / shares)            # half of the first increment's cycles
+    stage.done_increments, stage.last_increment = 4, 400
+    assert at(400) == pytest.approx(4 / shares)             # expanded; overlaps not yet measured
+    stage.overlap = 0.2
+    assert at(500) == pytest.approx(4 / shares)             # the first overlap measured: relaxing starts
+    stage.overlap = 0.02 * math.sqrt(10)                    # halfway down on a log scale
+    assert at(600) == pytest.approx(4.5 / shares)
+    if seats:
+        stage.phase, stage.ratio = SEAT, math.inf            # released onto the grips, no ratio yet
+        assert at(700) == pytest.approx(5 / shares)
+        stage.ratio = 0.1
+        assert at(800) == pytest.approx(5 / shares)
+        stage.ratio = 0.01 * math.sqrt(10)
+        assert at(900) == pytest.approx(5.5 / shares)
+        assert at(900) < 1.0
+    stage.phase = DONE
+    assert at(1000) == 1.0
+    assert seen == sorted(seen)
