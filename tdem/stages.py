@@ -622,18 +622,18 @@ class GenerateStage(Stage):
         # relaxation: the max overlap falling to its tolerance, on a log scale; with grips to seat,
         # one more for the seating: the unbalanced ratio falling to equilibrium_ratio (on the paper
         # case seating takes two thirds of the stage's steps).
+        if self.phase == DONE:
+            return 1.0
         increments = self.config.increments
         share = 1.0 / (increments + 1 + (1 if self.seats else 0))
         if self.done_increments < increments:
             partial = min(1.0, (run.sim.state.step - self.last_increment) / self.config.cycles)
             return (self.done_increments + partial) * share
-        if self.phase in (SEAT, DONE):
-            if self.phase == SEAT and math.isfinite(self.ratio) and \
-                    not math.isfinite(getattr(self, "first_seat_ratio", math.inf)):
+        if self.phase == SEAT:
+            if math.isfinite(self.ratio) and not math.isfinite(getattr(self, "first_seat_ratio", math.inf)):
                 self.first_seat_ratio = self.ratio
-            seated = 1.0 if self.phase == DONE else \
-                _log_fraction(getattr(self, "first_seat_ratio", math.inf), self.ratio, self.config.equilibrium_ratio)
-            return min(1.0, (increments + 1 + (seated or 0.0)) * share)
+            seated = _log_fraction(getattr(self, "first_seat_ratio", math.inf), self.ratio, self.config.equilibrium_ratio)
+            return (increments + 1 + (seated or 0.0)) * share
         if math.isfinite(self.overlap) and not math.isfinite(getattr(self, "first_overlap", math.inf)):
             self.first_overlap = self.overlap
         relaxed = _log_fraction(getattr(self, "first_overlap", math.inf), self.overlap, self.config.overlap_tolerance)

@@ -317,7 +317,6 @@ def test_the_generate_bar_gives_seating_the_grips_its_own_share(seats):
         assert at(800) == pytest.approx(5 / shares)
         stage.ratio = 0.01 * math.sqrt(10)
         assert at(900) == pytest.approx(5.5 / shares)
-        assert at(900) < 1.0
     stage.phase = DONE
     assert at(1000) == 1.0
     assert seen == sorted(seen)
