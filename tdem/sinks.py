@@ -192,6 +192,8 @@ class ProgressSink:
     the stage's key numbers; in shear, gamma, tau/sigma_v, sigma_v and
     eps_v are the values of the /series row of that record (``recorder``), so
     the strain shown is the strain stored (the magnitude on bidirectional paths).
+    The bar shows the furthest the stage has come: a measure that goes back for a while (an
+    unbalanced ratio rising again as a released cap settles) holds it, never moves it back.
 
     clock: seconds, monotonic (a synthetic one in tests); tty: force the bar
     (True) or plain lines (False); default: ``stream.isatty()``.
@@ -208,6 +210,7 @@ class ProgressSink:
         self._stage = None  # index of the stage the bar belongs to
         self._bar = None
         self._t_stage = self._f_stage = 0.0
+        self._f_best = 0.0  # the furthest fraction of the current stage so far
         self._t_last, self._step_last = 0.0, 0
         self._t_end: float | None = None  # clock at the last stage end
         self._run = None
@@ -224,6 +227,7 @@ class ProgressSink:
     def _start_stage(self, run, stage_index: int, now: float, fraction: float) -> None:
         self._close_bar()
         self._stage = stage_index
+        self._f_best = 0.0
         if self._t_end is not None:  # the stage began when the previous one ended, at fraction 0
             self._t_stage, self._f_stage = self._t_end, 0.0
         else:  # the first record seen (a run's first, or a resumed one's)
@@ -269,6 +273,8 @@ class ProgressSink:
         fraction = min(1.0, max(0.0, fraction)) if known else 0.0
         if self._stage != stage_index:
             self._start_stage(run, stage_index, now, fraction)
+        if known:
+            fraction = self._f_best = max(self._f_best, fraction)
         if self.recorder is not None:
             self.recorder.update(run)
         step = run.sim.state.step

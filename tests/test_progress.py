@@ -65,6 +65,27 @@ def test_plain_lines_carry_the_fraction_eta_and_rate_from_the_clock():
     assert "settle text" in third
 
 
+def test_the_bar_holds_the_furthest_fraction_and_starts_again_with_the_next_stage():
+    """A stage measure that goes back (an unbalanced ratio rising again) holds the bar; the next
+    stage's bar starts from its own fraction."""
+    clock, stream = Clock(), io.StringIO()
+    stages = [FakeStage("settle", "settle", {0: 0.2, 1000: 0.5, 2000: 0.3, 3000: 0.6}),
+              FakeStage("consolidate", "consolidate", {4000: 0.1})]
+    run = fake_run(stages)
+    sink = ProgressSink(stream, clock=clock, tty=False)
+    for step in (0, 1000, 2000, 3000):
+        clock.now += 10.0
+        run.sim.state.step = step
+        sink.record(run, 0)
+    run.stage_seconds.append(40.0)
+    run.stage_steps.append(3000)
+    sink.stage_end(run, 0)
+    run.sim.state.step = 4000
+    sink.record(run, 1)
+    heads = [line.split("]")[1].split("%")[0].strip() for line in lines_of(stream) if "done:" not in line]
+    assert heads == ["20.0", "50.0", "50.0", "60.0", "10.0"]
+
+
 def test_a_stage_is_timed_from_the_end_of_the_one_before_and_the_summary_has_peak_and_onset():
     clock, stream = Clock(), io.StringIO()
     values = {1000: (0.02, 0.30, 2.0e5, 0.001), 2000: (0.05, 0.52, 2.01e5, 0.003),
