@@ -632,7 +632,8 @@ class GenerateStage(Stage):
         if self.phase == SEAT:
             if math.isfinite(self.ratio) and not math.isfinite(getattr(self, "first_seat_ratio", math.inf)):
                 self.first_seat_ratio = self.ratio
-            seated = _log_fraction(getattr(self, "first_seat_ratio", math.inf), self.ratio, self.config.equilibrium_ratio)
+            seated = _log_fraction(getattr(self, "first_seat_ratio", math.inf), self.ratio,
+                                   self.config.equilibrium_ratio)
             return (increments + 1 + (seated or 0.0)) * share
         if math.isfinite(self.overlap) and not math.isfinite(getattr(self, "first_overlap", math.inf)):
             self.first_overlap = self.overlap
