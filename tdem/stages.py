@@ -164,6 +164,13 @@ class Stage:
         """How far the stage is towards its own stop target, in [0, 1] (progress bars); None if unknown."""
         return None
 
+    def _falling(self, first_name: str, now: float, target: float) -> float | None:
+        """Progress of a measure falling to `target`, on a log scale, from the first finite value seen
+        (kept as attribute `first_name`)."""
+        if math.isfinite(now) and not math.isfinite(getattr(self, first_name, math.inf)):
+            setattr(self, first_name, now)
+        return _log_fraction(getattr(self, first_name, math.inf), now, target)
+
 
 class CycleStage(Stage):
     """Plain time stepping for a fixed number of steps."""
@@ -630,14 +637,9 @@ class GenerateStage(Stage):
             partial = min(1.0, (run.sim.state.step - self.last_increment) / self.config.cycles)
             return (self.done_increments + partial) * share
         if self.phase == SEAT:
-            if math.isfinite(self.ratio) and not math.isfinite(getattr(self, "first_seat_ratio", math.inf)):
-                self.first_seat_ratio = self.ratio
-            seated = _log_fraction(getattr(self, "first_seat_ratio", math.inf), self.ratio,
-                                   self.config.equilibrium_ratio)
+            seated = self._falling("first_seat_ratio", self.ratio, self.config.equilibrium_ratio)
             return (increments + 1 + (seated or 0.0)) * share
-        if math.isfinite(self.overlap) and not math.isfinite(getattr(self, "first_overlap", math.inf)):
-            self.first_overlap = self.overlap
-        relaxed = _log_fraction(getattr(self, "first_overlap", math.inf), self.overlap, self.config.overlap_tolerance)
+        relaxed = self._falling("first_overlap", self.overlap, self.config.overlap_tolerance)
         return (increments + (relaxed or 0.0)) * share
 
 
@@ -759,9 +761,7 @@ class ConsolidateStage(Stage):
         if self.in_tolerance_since is None:
             return 0.5 * min(reach, 0.99)
         held = min(1.0, (run.sim.state.step - self.in_tolerance_since) / max(c.hold_steps, 1))
-        steady = _log_fraction(getattr(self, "first_ratio", math.inf), self.ratio, c.ratio)
-        if math.isfinite(self.ratio) and not math.isfinite(getattr(self, "first_ratio", math.inf)):
-            self.first_ratio = self.ratio
+        steady = self._falling("first_ratio", self.ratio, c.ratio)
         return 0.5 + 0.25 * held + 0.25 * (steady or 0.0)
 
 
