@@ -50,6 +50,7 @@ LIVE_COLORS = ("displacement", "velocity", "stage")  # viz.color_by
 RENDER_COLORS = ("displacement", "velocity", "radius")  # tdem render --color-by (snapshots have radii, no stage)
 FORCE_SELECTIONS = ("all", "above_mean", "none")  # viz.forces: contacts rerun logs
 FRAME_FORCE_SELECTIONS = ("all", "above_mean")  # contacts a force frame draws
+WAIT_POLICIES = ("active", "passive")  # simulation.wait_policy: how idle cores wait (tdem.awake)
 RERUN_SERVE_PORT = 9877  # rerun = serve: not 9876, the viewer's own (`rerun URL` would hand the stream to itself)
 
 
@@ -61,6 +62,10 @@ class SimulationConfig:
     gravity: Vec3 = _f((0.0, 0.0, -9.81), doc="gravitational acceleration [m/s^2]")
     arch: str = _f("cpu", choices=ARCHES)
     seed: int = _f(0, min=0, max=2**63 - 1, doc="seed for every random choice of the run")
+    wait_policy: str = _f("active", choices=WAIT_POLICIES,
+                          doc="arch cpu on Linux: \"active\" keeps a lowest-priority spinner on each core so "
+                              "that Taichi's workers wake at once between the step's loops (up to 2x faster on "
+                              "VMs whose idle cores halt); \"passive\" lets idle cores sleep; results are the same")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -472,7 +472,7 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
             source = _from_source(config, options)
 
     with Interrupts.held():  # a signal now is delivered after the import, as Interrupted
-        from . import io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
+        from . import awake, io, runtime, simulation, sinks as sink_types, specimen, stages  # Taichi loads here
 
     arch = runtime.init(config.simulation.arch)
     stage_list = stages.build_stages(config)
@@ -534,7 +534,8 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
         if source is not None:
             checkpointer.last_step = int(source[1]["step"])
         try:
-            stages.run_stages(run, stage_list, monitor=checkpointer, resume=resume)
+            with awake.kept_awake(config.simulation.wait_policy, arch):
+                stages.run_stages(run, stage_list, monitor=checkpointer, resume=resume)
         except stages.RunFailed as err:
             print(f"tdem: run failed: {err}", file=sys.stderr)
             kept = " and a snapshot of the failed state" if _snapshot_failure(run, err) else ""

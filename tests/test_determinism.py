@@ -140,8 +140,11 @@ def test_cli_runs_are_identical(tmp_path):
     cfg = tmp_path / "case.toml"
     cfg.write_text(text)
     outs = [tmp_path / "a", tmp_path / "b"]
-    procs = [subprocess.Popen([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for out in outs]
+    # Either wait policy (tdem.awake): the helpers that keep cores awake change no result.
+    procs = [subprocess.Popen([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out),
+                               "--set", f"simulation.wait_policy={policy}"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for out, policy in zip(outs, ("active", "passive"))]
     for proc in procs:
         _, stderr = proc.communicate(timeout=300)
         assert proc.returncode == 0, stderr

@@ -20,7 +20,7 @@ import tomllib
 
 import numpy as np
 
-from tdem.config import ARCHES
+from tdem.config import ARCHES, WAIT_POLICIES
 
 
 def build_config_text(box: float, height: float) -> str:
@@ -100,14 +100,21 @@ def main() -> None:
     parser.add_argument("--arch", default="cpu", choices=ARCHES)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    parser.add_argument("--wait-policy", default="active", choices=WAIT_POLICIES,
+                        help="how idle cores wait between the step's loops (simulation.wait_policy, tdem.awake)")
     parser.add_argument("--chunks", type=int, default=10, help="timed chunks; the median and the best are reported")
     parser.add_argument("--profile", action="store_true",
                         help="also print Taichi's kernel profiler table for the timed steps (device time per task)")
     args = parser.parse_args()
 
-    from tdem import runtime
+    from tdem import awake, runtime
 
-    runtime.init(args.arch, threads=args.threads, profile=args.profile)
+    arch = runtime.init(args.arch, threads=args.threads, profile=args.profile)
+    with awake.kept_awake(args.wait_policy, arch, args.threads):
+        timed_run(args)
+
+
+def timed_run(args) -> None:
     import taichi as ti
 
     sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle)
@@ -155,7 +162,8 @@ def main() -> None:
     peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     step_ms = wall / args.steps * 1e3
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}, "
+          f"wait policy {args.wait_policy}")
     rows = sim.state.slots.rows()
     print(f"balls: {n}, box {box * 1e3:.1f} mm, slot capacity/ball {sim.state.slots.capacity / n:.2f} (rows hold "
           f"{rows.mean():.2f} on average, {rows.max()} at most), contacts per particle {contacts_pp:.2f}")

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from tdem.config import ARCHES
+from tdem.config import ARCHES, WAIT_POLICIES
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench import build_bed  # noqa: E402  (tools/ is a folder of scripts, not a package)
@@ -44,14 +44,21 @@ def main() -> None:
     parser.add_argument("--arch", default="cpu", choices=ARCHES)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    parser.add_argument("--wait-policy", default="active", choices=WAIT_POLICIES,
+                        help="how idle cores wait between the step's loops (simulation.wait_policy, tdem.awake)")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     if not sizes or min(sizes) < 1 or args.rounds < 1 or args.work < 1:
         parser.error("--sizes needs positive ball counts, --rounds and --work positive values")
 
-    from tdem import runtime
+    from tdem import awake, runtime
 
-    runtime.init(args.arch, threads=args.threads)
+    arch = runtime.init(args.arch, threads=args.threads)
+    with awake.kept_awake(args.wait_policy, arch, args.threads):
+        timed_run(args)
+
+
+def timed_run(args) -> None:
     import taichi as ti
 
     beds = {}
@@ -77,7 +84,8 @@ def main() -> None:
             chunk_rebuild_s[n].append(sum(rebuild_s[n]) - spent)
             rebuilds[n] += sim.search.rebuild_count - before
 
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}; "
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}, "
+          f"wait policy {args.wait_policy}; "
           f"{args.rounds} rounds of chunks of about {args.work:.2g} particle-steps, sizes in turn")
     print("| balls | steps a chunk | per step, median (best) | particle-steps/s, median | ns per particle-step "
           "| rebuilds per 1,000 steps | ns per particle-step, rebuilds left out | one rebuild, ns per ball (median) "
