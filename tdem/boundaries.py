@@ -129,6 +129,10 @@ def move_ring(rv: ti.template(), r: ti.i32, force: vec3, mass: ti.f64, free: ti.
     rv[r, POSITION] += v * dt
 
 
+MASKED_PLANES = 31  # planes 0..30 have a bit in Planes.near; any further plane is checked by every ball
+EVERY_PLANE = -1  # a Planes.near entry with every bit set
+
+
 class Planes:
     """Infinite planes (the caps and any listed facets), translating with the control's velocity.
 
@@ -136,6 +140,12 @@ class Planes:
     fv: (B, F, 3) vec3 [SHEAR], [ROLL] history, [FORCE] force on the ball [N];
     fa: (B, F) i32 1 while in contact. Piece 1 is the plane, piece 2 the ball,
     so the normal is the plane's; family BALL_FACET.
+    near: (B,) i32, bit f set when ball i may touch plane f before the next neighbour rebuild
+    (LIGGGHTS' wall neighbour list, as a bit mask): set at each rebuild for the planes within the
+    skin (`mark_near_planes`), every bit when that cannot be vouched for (Simulation: a plane
+    moved by the host, a restore, planes that travelled half the skin along their normals). A
+    ball skips the planes whose bit is clear: they are out of its reach and it was not touching
+    them, so their evaluation would change nothing.
     """
 
     name = "facets"
@@ -146,6 +156,8 @@ class Planes:
         self.fg = vectors(f, 2)
         self.fv = vectors(b, f, 3)
         self.fa = scalars(ti.i32, b, f)
+        self.near = scalars(ti.i32, b)
+        self.near.fill(EVERY_PLANE)
         self.block_load = vectors((b + BLOCK - 1) // BLOCK, f)
         self.load = vectors(f)
         geometry = np.zeros((max(f, 1), 2, 3))
@@ -160,10 +172,13 @@ class Planes:
 
     @staticmethod
     @ti.func
-    def ball_contacts(law_key: ti.template(), params: F2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, facet_count: ti.i32,
-                      dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
-                      force: ti.template(), torque: ti.template()):
+    def ball_contacts(law_key: ti.template(), params: F2, fg: V2, fv: V3, fa: I2, near: I1, facet_velocity: V1,
+                      facet_count: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64,
+                      mi: ti.f64, force: ti.template(), torque: ti.template()):
+        mask = near[i]
         for f in range(facet_count):
+            if f < MASKED_PLANES and (mask >> f) & 1 == 0:
+                continue
             normal = fg[f, NORMAL]
             overlap = ri - (xi - fg[f, POINT]).dot(normal)
             was_active = fa[i, f]
@@ -185,6 +200,27 @@ class Planes:
         ti.loop_config(serialize=True)
         for f in range(facet_count):
             fg[f, POINT] += facet_velocity[f] * dt
+
+
+@ti.kernel
+def mark_near_planes(pv: V2, ps: F2, fg: V2, fa: I2, near: I1, ball_count: ti.i32, facet_count: ti.i32,
+                     skin: ti.f64):
+    """Planes.near at a neighbour rebuild: the planes each ball touches or is within ``skin`` of
+    (its gap to them below the skin), every plane past MASKED_PLANES besides."""
+    for i in range(ball_count):
+        mask = 0
+        for f in range(ti.min(facet_count, MASKED_PLANES)):
+            gap = (pv[X, i] - fg[f, POINT]).dot(fg[f, NORMAL]) - ps[RADIUS, i]
+            if gap < skin or fa[i, f] == 1:
+                mask |= 1 << f
+        near[i] = mask
+
+
+@ti.kernel
+def fill_mask(near: I1, count: ti.i32, value: ti.i32):
+    """near[:count] = value (every plane checked by every ball, until the next rebuild)."""
+    for i in range(count):
+        near[i] = value
 
 
 @ti.kernel

@@ -39,7 +39,8 @@ def step_kernel(law_key: str, ring_kind: int):
 
     @ti.kernel
     def step_kernel(pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2,
-                    si: I2, rev: I2, fg: V2, fv: V3, fa: I2, facet_velocity: V1, rv: V2, bv: V2, bi: I2, block: V2,
+                    si: I2, rev: I2, fg: V2, fv: V3, fa: I2, near: I1, facet_velocity: V1, rv: V2, bv: V2, bi: I2,
+                    block: V2,
                     pebble_offset: V1, ring_mass: F1, grip_shift: V1, grip_offset: V1, grip_cap: I1,
                     params: F2,
                     control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
@@ -60,8 +61,8 @@ def step_kernel(law_key: str, ring_kind: int):
             torque = vec3(0.0)
             contacts.listed_contacts(law_key, params, pv, ps, start, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
                                      ri, mi, force, torque)
-            boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, facet_velocity, facet_count, dt, i, xi, vi,
-                                            wi, ri, mi, force, torque)
+            boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, near, facet_velocity, facet_count, dt, i,
+                                            xi, vi, wi, ri, mi, force, torque)
             if ti.static(ring_kind == boundaries.SmoothRings.kind):
                 boundaries.SmoothRings.ball_contacts(law_key, params, rv, bv, bi, ring_mass, ring_count, ring_height,
                                                      ring_radius, dt, i, xi, vi, wi, ri, mi, force, torque)
@@ -119,6 +120,9 @@ class Simulation:
         self.control = control
         self.search = neighbors.NeighborSearch(model.particle_count, float(state.radii().max()), model.skin)
         self._servo_out = ti.ndarray(ti.f64, shape=3)
+        # How far the planes have travelled along their normals since the last rebuild [m]; inf once
+        # every ball checks every plane again (boundaries.Planes.near: EVERY_PLANE until the next rebuild).
+        self._plane_travel = math.inf
         rings = model.rings
         self._ring_scalars = (model.ring_count, model.pebbles_per_ring, rings.height if rings else 1.0,
                               rings.inner_radius if rings else 0.0)
@@ -133,7 +137,32 @@ class Simulation:
         s, m = self.state, self.model
         s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse)
         integrate.copy_positions(s.pv, m.particle_count)
+        planes = s.planes
+        boundaries.mark_near_planes(s.pv, s.ps, planes.fg, planes.fa, planes.near, m.ball_count, m.facet_count,
+                                    m.skin)
+        self._plane_travel = 0.0
         s.needs_rebuild = False
+
+    def check_every_plane(self) -> None:
+        """Every ball checks every plane until the next rebuild: call it after moving a plane from the host."""
+        boundaries.fill_mask(self.state.planes.near, self.model.ball_count, boundaries.EVERY_PLANE)
+        self._plane_travel = math.inf
+
+    def _planes_travel(self, steps: int) -> None:
+        """Count the planes' travel along their normals over the next ``steps`` steps (at the control's
+        velocities, which hold between host calls); before it could reach half the skin, every ball
+        checks every plane until the next rebuild. With the balls' own half skin (the rebuild trigger)
+        no ball outside a plane's skin at the rebuild can then reach it unchecked."""
+        if self._plane_travel == math.inf:
+            return
+        c, m = self.control, self.model
+        along_normal = np.einsum("ij,ij->i", c.facet_velocity[: m.facet_count], m.facet_normal)
+        speed = float(np.abs(along_normal).max(initial=0.0))
+        travel = self._plane_travel + steps * m.dt * speed
+        if travel >= 0.5 * m.skin:
+            self.check_every_plane()
+        else:
+            self._plane_travel = travel
 
     def _check_neighbors(self) -> None:
         s, m = self.state, self.model
@@ -160,6 +189,7 @@ class Simulation:
             if s.steps_to_check <= 0 or s.needs_rebuild:
                 self._check_neighbors()
             steps = min(count, s.steps_to_check)
+            self._planes_travel(steps)
             self._graphs().run(self._step_args(), steps)
             s.steps_to_check -= steps
             s.step += steps
@@ -177,7 +207,8 @@ class Simulation:
         planes, rings, slots = s.planes, s.rings, s.slots
         ring_count, per_ring, height, inner = self._ring_scalars
         return (s.pv, s.ps, s.motion, slots.start, slots.count, slots.sv, slots.si, s.reverse.rev,
-                planes.fg, planes.fv, planes.fa, c.facet_velocity_d, rings.rv, rings.bv, rings.bi, rings.block,
+                planes.fg, planes.fv, planes.fa, planes.near, c.facet_velocity_d, rings.rv, rings.bv, rings.bi,
+                rings.block,
                 m.pebble_offset, m.ring_mass, c.grip_shift_d, m.grip_offset, m.grip_cap,
                 c.params, c.values,
                 m.ball_count, m.facet_count, ring_count, per_ring, m.grip_start, m.grip_count, height, inner,
@@ -185,6 +216,7 @@ class Simulation:
 
     def launch_step(self) -> None:
         """One direct launch of the step kernel with the current lists (no neighbour check)."""
+        self._planes_travel(1)
         self._kernel()(*self._step_args())
 
     def scale_ball_radii(self, factor: float) -> None:
@@ -253,7 +285,8 @@ class Simulation:
         """Bytes of the solver's device arrays (state, contact list, reverse list, cell grid, boundaries)."""
         s = self.state
         arrays = [s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
-                  s.planes.fg, s.planes.fv, s.planes.fa, s.planes.block_load, s.rings.rv, s.rings.bv, s.rings.bi,
+                  s.planes.fg, s.planes.fv, s.planes.fa, s.planes.near, s.planes.block_load, s.rings.rv, s.rings.bv,
+                  s.rings.bi,
                   s.rings.block, self.model.pebble_offset, self.model.ring_mass]
         grid = self.search.grid
         if grid is not None:
@@ -272,6 +305,7 @@ class Simulation:
         self.state.load_arrays(arrays)
         self.state.reverse = self.search.reverse_for(self.state.slots, self.state.reverse)
         self.search.min_cell = 2.0 * float(self.state.radii().max()) + self.model.skin
+        self.check_every_plane()  # the mask is not part of a checkpoint
 
     def export_arrays(self) -> dict[str, np.ndarray]:
         """Everything a checkpoint needs, as exact numpy copies: the state (with the radii, masses

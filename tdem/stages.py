@@ -426,6 +426,7 @@ def hold_planes_before_grips(sim: Simulation, *, hold: bool) -> None:
             points[facet] += step if hold else -step
             sim.control.set_grip_shift(facet, -step if hold else np.zeros(3))
     sim.state.facet_point.from_numpy(points)
+    sim.check_every_plane()
 
 
 # Generate stage phases: expanding (increments, then relaxing overlaps), the friction loop, seating
