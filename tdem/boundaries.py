@@ -330,7 +330,8 @@ class PebbleRings(Rings):
     @staticmethod
     @ti.func
     def advance(pv: V2, rv: V2, sv: V2, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
-                ring_count: ti.i32, per_ring: ti.i32, control: F1, alpha: ti.f64, dt: ti.f64):
+                ring_count: ti.i32, per_ring: ti.i32, control: F1, alpha: ti.f64, dt: ti.f64, serial: ti.template()):
+        ti.loop_config(serialize=serial)
         for r in range(ring_count):
             force = vec3(0.0)
             for p in range(r * per_ring, (r + 1) * per_ring):
@@ -339,6 +340,7 @@ class PebbleRings(Rings):
                     force += sv[rev[q, 1 + k], SLOT_FORCE]
             move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], alpha, dt)
         max_displacement_sq = 0.0
+        ti.loop_config(serialize=serial)
         for p in range(ring_count * per_ring):
             q = ball_count + p
             r = p // per_ring
@@ -456,11 +458,12 @@ class CapGrips:
     @staticmethod
     @ti.func
     def advance(pv: V2, fg: V2, facet_velocity: V1, grip_shift: V1, grip_offset: V1, grip_cap: I1, motion: F1,
-                grip_start: ti.i32, grip_count: ti.i32):
+                grip_start: ti.i32, grip_count: ti.i32, serial: ti.template()):
         """Each grip to its cap's point plus its offset, with the cap's velocity. Their loads are not
         needed to move them (the caps move as the stages say): `grip_loads` sums them when asked."""
         max_displacement_sq = 0.0
         max_speed_sq = 0.0
+        ti.loop_config(serialize=serial)
         for g in range(grip_count):
             q = grip_start + g
             f = grip_cap[g]

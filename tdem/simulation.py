@@ -19,7 +19,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import boundaries, contacts, integrate, neighbors
+from . import boundaries, contacts, integrate, neighbors, runtime
 from .launch import launcher, read, read_vector
 from .config import Config
 from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, MASS, RADIUS, V1, V2, V3, W, X
@@ -35,7 +35,13 @@ vec3 = ti.math.vec3
 def step_kernel(law_key: str, ring_kind: int):
     """The step kernel of a law key (tdem.laws.family_laws) and a ring kind (boundaries.RING_KINDS),
     built once per process (compile-time choices closed over, not template arguments: a compute
-    graph takes only ndarrays and scalars)."""
+    graph takes only ndarrays and scalars).
+
+    On the CPU the boundaries' loops after the gather (grips, rings, pebbles: at most a few
+    thousand light iterations) run serially on the launching thread: handing a loop to Taichi's
+    thread pool costs about 40 us here, more than their work. On a GPU they stay parallel.
+    """
+    serial = runtime.active_arch() in (None, "cpu")
 
     @ti.kernel
     def step_kernel(pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2,
@@ -74,10 +80,10 @@ def step_kernel(law_key: str, ring_kind: int):
         integrate.gather_and_integrate(pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
         boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
         boundaries.CapGrips.advance(pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
-                                    grip_count)
+                                    grip_count, serial)
         if ti.static(ring_kind == boundaries.PebbleRings.kind):
             boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
-                                           pebbles_per_ring, control, alpha, dt)
+                                           pebbles_per_ring, control, alpha, dt, serial)
         if ti.static(ring_kind == boundaries.SmoothRings.kind):
             boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, alpha, dt)
 
