@@ -2,8 +2,8 @@
 
 Taichi's CPU backend runs each parallel loop of a kernel on a thread pool
 whose workers sleep on a condition variable until the next loop; the step
-kernel has three parallel loops, so every worker is put to sleep and woken
-three times a step, several thousand times a second. A core left with nothing
+kernel's contact loop and gather are parallel loops, so every worker is put
+to sleep and woken twice a step, thousands of times a second. A core left with nothing
 to run goes idle, and on a virtual machine an idle vCPU halts: the next
 wake-up then waits for the host to schedule that vCPU again, tens to hundreds
 of microseconds, longer when the host is busy. On the 2-core development VM
