@@ -55,10 +55,10 @@ def main() -> None:
 
     arch = runtime.init(args.arch, threads=args.threads)
     with awake.kept_awake(args.wait_policy, arch, args.threads):
-        timed_run(args)
+        timed_run(args, sizes)
 
 
-def timed_run(args) -> None:
+def timed_run(args, sizes: list[int]) -> None:
     import taichi as ti
 
     beds = {}
