@@ -217,13 +217,6 @@ def mark_near_planes(pv: V2, ps: F2, fg: V2, fa: I2, near: I1, ball_count: ti.i3
 
 
 @ti.kernel
-def fill_mask(near: I1, count: ti.i32, value: ti.i32):
-    """near[:count] = value (every plane checked by every ball, until the next rebuild)."""
-    for i in range(count):
-        near[i] = value
-
-
-@ti.kernel
 def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: V2, load: V1):
     """load[f] = force the balls exert on plane f [N]: partial sums per block of balls, then over
     the blocks in order (deterministic, parallel)."""

@@ -151,7 +151,7 @@ class Simulation:
 
     def check_every_plane(self) -> None:
         """Every ball checks every plane until the next rebuild: call it after moving a plane from the host."""
-        boundaries.fill_mask(self.state.planes.near, self.model.ball_count, boundaries.EVERY_PLANE)
+        self.state.planes.near.fill(boundaries.EVERY_PLANE)
         self._plane_travel = math.inf
 
     def _planes_travel(self, steps: int) -> None:
