@@ -167,8 +167,13 @@ class Planes:
 
 
     def views(self) -> dict:
-        return {"facet_point": View(self.fg, POINT), "facet_shear": View(self.fv, SHEAR),
-                "facet_roll": View(self.fv, ROLL), "facet_force": View(self.fv, FORCE), "facet_active": View(self.fa)}
+        return {"facet_point": View(self.fg, POINT), "facet_shear": View(self.fv, SHEAR, per_ball=True),
+                "facet_roll": View(self.fv, ROLL, per_ball=True), "facet_force": View(self.fv, FORCE, per_ball=True),
+                "facet_active": View(self.fa, per_ball=True)}
+
+    def ball_arrays(self) -> list:
+        """(array, axis) of each array indexed by ball: moved with the balls (tdem.reorder)."""
+        return [(self.fv, 0), (self.fa, 0), (self.near, 0)]
 
     @staticmethod
     @ti.func
@@ -290,6 +295,7 @@ class Rings:
         rings = model.rings
         count = rings.count if rings is not None else 0
         b = model.ball_count if per_ball else 0
+        self.per_ball = per_ball
         self.rv = vectors(count, 3)
         self.bv = vectors(b, 3)
         self.bi = scalars(ti.i32, b, 2)
@@ -302,6 +308,10 @@ class Rings:
 
     def views(self) -> dict:
         return {"ring_position": View(self.rv, POSITION), "ring_velocity": View(self.rv, VELOCITY)}
+
+    def ball_arrays(self) -> list:
+        """(array, axis) of each array indexed by ball (smooth rings' contacts; none for the others)."""
+        return [(self.bv, 0), (self.bi, 0)] if self.per_ball else []
 
 
 class NoRings(Rings):
@@ -364,9 +374,10 @@ class SmoothRings(Rings):
 
 
     def views(self) -> dict:
-        return {**super().views(), "ring_contact": View(self.bi, RING), "ring_shear": View(self.bv, SHEAR),
-                "ring_roll": View(self.bv, ROLL), "ring_active": View(self.bi, ACTIVE),
-                "ring_contact_force": View(self.bv, FORCE)}
+        return {**super().views(), "ring_contact": View(self.bi, RING, per_ball=True),
+                "ring_shear": View(self.bv, SHEAR, per_ball=True), "ring_roll": View(self.bv, ROLL, per_ball=True),
+                "ring_active": View(self.bi, ACTIVE, per_ball=True),
+                "ring_contact_force": View(self.bv, FORCE, per_ball=True)}
 
     @staticmethod
     @ti.func
@@ -447,6 +458,9 @@ class CapGrips:
 
     def views(self) -> dict:
         return {"grip_load": View(self.load)}
+
+    def ball_arrays(self) -> list:
+        return []
 
     @staticmethod
     @ti.func

@@ -61,7 +61,7 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     position = position_all[:b]
     radius = s.radii()
     slots = s.slots
-    rows, partner, index = slots.live_pairs()
+    rows, partner, index = s.live_pairs()
     force = slots.force.to_numpy()[index]
     branch = position_all[partner] - position[rows]
     distance = np.linalg.norm(branch, axis=1)

@@ -19,7 +19,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from . import boundaries, contacts, integrate, neighbors, runtime
+from . import boundaries, contacts, integrate, neighbors, reorder, runtime
 from .launch import launcher, read, read_vector
 from .config import Config
 from .storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, MASS, RADIUS, V1, V2, V3, W, X
@@ -125,6 +125,7 @@ class Simulation:
         self.state = state
         self.control = control
         self.search = neighbors.NeighborSearch(model.particle_count, float(state.radii().max()), model.skin)
+        self.reorderer = reorder.Reorderer()
         self._servo_out = ti.ndarray(ti.f64, shape=3)
         # How far the planes have travelled along their normals since the last rebuild [m]; inf once
         # every ball checks every plane again (boundaries.Planes.near: EVERY_PLANE until the next rebuild).
@@ -139,8 +140,11 @@ class Simulation:
         return self.state.step * self.model.dt
 
     def rebuild(self) -> None:
-        """Rebuild the neighbour list now, carrying contact history across."""
+        """Rebuild the neighbour list now, carrying contact history across; first move the balls into
+        cell order if their order has decayed (tdem.reorder)."""
         s, m = self.state, self.model
+        if self.reorderer.decayed(s.pv, m.ball_count, self.search.min_cell):
+            self.reorderer.apply(s, self.search.min_cell)
         s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse)
         integrate.copy_positions(s.pv, m.particle_count)
         planes = s.planes
@@ -148,6 +152,15 @@ class Simulation:
                                     m.skin)
         self._plane_travel = 0.0
         s.needs_rebuild = False
+
+    def reorder(self, permutation: np.ndarray | None = None) -> bool:
+        """Move the balls into cell order now (or into ``permutation``, device index d then holding the
+        ball now at permutation[d]) and rebuild the list; False when they already were. Results are
+        the same physics, not the same bits: the sums run in another order."""
+        moved = self.reorderer.apply(self.state, self.search.min_cell, permutation)
+        if moved:
+            self.rebuild()
+        return moved
 
     def check_every_plane(self) -> None:
         """Every ball checks every plane until the next rebuild: call it after moving a plane from the host."""

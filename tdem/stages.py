@@ -355,7 +355,7 @@ class Servo:
 def max_overlap_ratio(sim: Simulation) -> float:
     """Largest contact overlap / smaller radius over ball contacts [-]."""
     s = sim.state
-    rows, partner, _ = s.slots.live_pairs()
+    rows, partner, _ = s.live_pairs()
     if not len(rows):
         return 0.0
     pos = s.position.to_numpy()

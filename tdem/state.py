@@ -13,8 +13,8 @@ import taichi as ti
 from . import laws, storage
 from .boundaries import boundaries_for
 from .launch import launcher, set_vector
-from .storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X, View,
-                     scalars, vectors)
+from .storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X,
+                      BallOrder, View, scalars, vectors)
 from .model import Model
 from .neighbors import INITIAL_REVERSE_CAPACITY, ContactSlots, ReverseList
 
@@ -37,6 +37,8 @@ class State:
     Host views of pv and ps: position, velocity, spin, reference_position,
     ball_force, ball_torque, net_force, radius, mass, inertia.
     step: steps taken; steps_to_check: steps until the next rebuild check.
+    order: where each ball is kept on the device (tdem.storage.BallOrder; tdem.reorder moves them);
+    every host view of a quantity per ball shows the balls by id.
     """
 
     # What a checkpoint holds (ball_force and ball_torque are rewritten by every step before use).
@@ -61,15 +63,19 @@ class State:
         ps = np.zeros((3, max(p, 1)))
         ps[:, :p] = [model.initial_radius, model.initial_mass, model.initial_inertia]
         self.ps.from_numpy(ps)
+        self.order = BallOrder(b)
         for name, (array, row) in self.VIEWS.items():
-            setattr(self, name, View(getattr(self, array), row=row))
+            setattr(self, name, View(getattr(self, array), row=row, per_ball=True))
         self.boundaries = boundaries_for(model, facet_point)
         self.planes = self.boundaries[0]
         self.rings = self.boundaries[1] if len(self.boundaries) > 1 else None
         self.grips = self.boundaries[2]
-        for boundary in self.boundaries:
-            for key, view in boundary.views().items():
-                setattr(self, key, view)
+        # The boundaries' quantities by their checkpoint names (one View each: ball views map ids).
+        self.boundary_views = {key: view for boundary in self.boundaries for key, view in boundary.views().items()}
+        for key, view in self.boundary_views.items():
+            setattr(self, key, view)
+        for name in (*self.VIEWS, *self.boundary_views):
+            getattr(self, name).order = self.order
         self.slots = ContactSlots(b, model.initial_slots * b)
         self.reverse = ReverseList(p, INITIAL_REVERSE_CAPACITY)
         self.step = 0
@@ -77,26 +83,39 @@ class State:
         self.needs_rebuild = True
 
     def radii(self) -> np.ndarray:
-        """(P,) current radii [m] (a host copy)."""
-        return self.ps.to_numpy()[RADIUS, : self.particle_count]
+        """(P,) current radii [m] (a host copy, balls by id)."""
+        return self.radius.to_numpy()[: self.particle_count]
+
+    def ball_arrays(self) -> list:
+        """(array, axis) of every device array indexed by ball (particles, balls first), in the State and
+        its boundaries: what moves with the balls (tdem.reorder; the contact list is moved apart)."""
+        return [(self.pv, 1), (self.ps, 1)] + [entry for boundary in self.boundaries for entry in boundary.ball_arrays()]
+
+    def live_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ball id, partner id, slot) of each listed pair in contact (ContactSlots.live_pairs with the
+        balls' device indices mapped to their ids; pebbles and grips keep their indices)."""
+        owner, partner, index = self.slots.live_pairs()
+        return self.order.particle_ids(owner), self.order.particle_ids(partner), index
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Every dynamic quantity as numpy arrays (exact copies)."""
         out = {name: getattr(self, name).to_numpy() for name in self.ARRAYS}
-        for boundary in self.boundaries:
-            out.update({key: view.to_numpy() for key, view in boundary.views().items()})
+        out.update({key: view.to_numpy() for key, view in self.boundary_views.items()})
         for name in self.SLOT_ARRAYS:
             out[f"slots_{name}"] = getattr(self.slots, name).to_numpy()
         out["counters"] = np.array([self.step, self.steps_to_check, int(self.needs_rebuild)], np.int64)
+        if self.order.ids is not None:  # the slots are in device order
+            out["ball_order"] = self.order.ids.copy()
         return out
 
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Restore from ``to_arrays`` output; the caller rebuilds the reverse list."""
+        ids = arrays.get("ball_order")
+        self.order.ids = None if ids is None else np.asarray(ids, np.int64).copy()
         for name in self.ARRAYS:
             getattr(self, name).from_numpy(arrays[name])
-        for boundary in self.boundaries:
-            for key, view in boundary.views().items():
-                view.from_numpy(arrays[key])
+        for key, view in self.boundary_views.items():
+            view.from_numpy(arrays[key])
         self.slots = ContactSlots.from_arrays(arrays)
         self.step, self.steps_to_check, needs_rebuild = (int(v) for v in arrays["counters"])
         self.needs_rebuild = bool(needs_rebuild)

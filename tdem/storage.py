@@ -17,6 +17,9 @@ fields, which recompile for every new set of fields.
 
 ``View`` gives host code one quantity of a packed array with the ndarray
 interface it used before (``to_numpy``, ``from_numpy``, ``fill``, ``shape``).
+A view of a quantity per ball shows the balls by their ids, in the order
+the run was given them, whatever order they are kept in on the device
+(``BallOrder``, tdem.reorder).
 """
 
 from __future__ import annotations
@@ -55,18 +58,58 @@ def scalars(dtype, *shape: int) -> ti.Ndarray:
     return arr
 
 
+class BallOrder:
+    """Where each ball is kept on the device: ``ids[d]`` is the id of the ball at device index d,
+    or ``ids`` is None while they are kept in id order (tdem.reorder moves them into cell order).
+    Particles past the balls (ring pebbles, cap grips) never move."""
+
+    def __init__(self, ball_count: int):
+        self.ball_count = ball_count
+        self.ids: np.ndarray | None = None
+
+    def to_ids(self, values: np.ndarray) -> np.ndarray:
+        """Device-ordered values (balls first along axis 0) -> the same in id order."""
+        if self.ids is None:
+            return values
+        out = values.copy()
+        out[self.ids] = values[: self.ball_count]
+        return out
+
+    def to_device(self, values: np.ndarray) -> np.ndarray:
+        """Values in id order (balls first along axis 0) -> the same in device order."""
+        if self.ids is None:
+            return values
+        out = np.array(values, copy=True)
+        out[: self.ball_count] = np.asarray(values)[self.ids]
+        return out
+
+    def particle_ids(self, index: np.ndarray) -> np.ndarray:
+        """Device particle indices -> particle ids (balls mapped, pebbles and grips as they are)."""
+        if self.ids is None:
+            return index
+        index = np.asarray(index)
+        is_ball = index < self.ball_count
+        return np.where(is_ball, self.ids[np.where(is_ball, index, 0)], index)
+
+
 class View:
     """One quantity of a packed ndarray: ``array[row]`` (quantity-major arrays), the entries whose
     last index (before a vector's components) is ``column`` (slot-major arrays), ``array[:, cols]``,
-    or the whole array."""
+    or the whole array. With ``per_ball``, the view's first axis is the ball (or particle, balls
+    first) and host code sees and writes it in id order (``order``, a BallOrder, set by the State)."""
 
     def __init__(self, array: ti.Ndarray, column: int | None = None, cols: slice | int | None = None, *,
-                 row: int | None = None):
+                 row: int | None = None, per_ball: bool = False):
         self.array = array
         self.row = row
         self.column = column
         self.cols = cols
+        self.per_ball = per_ball
+        self.order: BallOrder | None = None
         self._vector = isinstance(array, ti.lang.matrix.VectorNdarray)
+
+    def _ordered(self) -> BallOrder | None:
+        return self.order if self.per_ball and self.order is not None and self.order.ids is not None else None
 
     def _index(self):
         if self.row is not None:
@@ -80,10 +123,15 @@ class View:
         return np.empty(self.array.shape, np.int8)[self._index()].shape
 
     def to_numpy(self) -> np.ndarray:
-        return np.ascontiguousarray(self.array.to_numpy()[self._index()])
+        values = np.ascontiguousarray(self.array.to_numpy()[self._index()])
+        order = self._ordered()
+        return values if order is None else order.to_ids(values)
 
     def from_numpy(self, values: np.ndarray) -> None:
         whole = self.array.to_numpy()
+        order = self._ordered()
+        if order is not None:
+            values = order.to_device(np.broadcast_to(values, whole[self._index()].shape))
         whole[self._index()] = values
         self.array.from_numpy(whole)
 

@@ -56,10 +56,12 @@ EXPANSION_INCREMENTS = 6  # radius expansion of the lattice in this many increme
 EXPANSION_STEPS = 300  # ... each followed by this many steps
 
 
-def build_bed(n: int, seed: int, settle: int):
+def build_bed(n: int, seed: int, settle: int, shuffle: bool = False):
     """The bench's bed: n balls on a lattice in a box of six facets, expanded to porosity ~0.40 and
-    settled under gravity for ``settle`` steps. Returns (simulation, box side [m], compile seconds,
-    preparation seconds). Taichi must be initialised."""
+    settled under gravity for ``settle`` steps; with ``shuffle`` the balls are given in a random
+    order (a packing listed in any order: tdem.reorder moves them into cell order at the first
+    rebuild). Returns (simulation, box side [m], compile seconds, preparation seconds). Taichi must
+    be initialised."""
     from tdem import config, generate
     from tdem.model import build_model
     from tdem.simulation import make_simulation
@@ -75,6 +77,8 @@ def build_bed(n: int, seed: int, settle: int):
     assert not problems, problems
     scale = generate.initial_scale(radius, domain)
     position = generate.place_on_lattice(radius, domain, scale, rng)
+    if shuffle:
+        position = position[rng.permutation(n)]
     model = build_model(cfg, radius * scale, np.full(n, 2650.0))
     sim = make_simulation(model, position, np.zeros_like(position), np.zeros_like(position),
                           np.array([f.point for f in cfg.facets]), np.zeros((6, 3)), gravity=tuple(model.gravity))
@@ -102,6 +106,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--wait-policy", default="active", choices=WAIT_POLICIES,
                         help="how idle cores wait between the step's loops (simulation.wait_policy, tdem.awake)")
+    parser.add_argument("--shuffle", action="store_true",
+                        help="give the balls in a random order (tdem.reorder moves them into cell order)")
+    parser.add_argument("--no-reorder", action="store_true",
+                        help="keep the balls in the order given (tdem.reorder off: what a random order costs)")
     parser.add_argument("--chunks", type=int, default=10, help="timed chunks; the median and the best are reported")
     parser.add_argument("--profile", action="store_true",
                         help="also print Taichi's kernel profiler table for the timed steps (device time per task)")
@@ -117,7 +125,11 @@ def main() -> None:
 def timed_run(args) -> None:
     import taichi as ti
 
-    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle)
+    if args.no_reorder:
+        from tdem import reorder
+
+        reorder.REORDER_MIN_BALLS = 2**62  # no bed is large enough
+    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle, args.shuffle)
 
     n = args.n
     contacts_pp = 2.0 * sim.contact_count() / n
@@ -167,7 +179,8 @@ def timed_run(args) -> None:
     rows = sim.state.slots.rows()
     print(f"balls: {n}, box {box * 1e3:.1f} mm, slot capacity/ball {sim.state.slots.capacity / n:.2f} (rows hold "
           f"{rows.mean():.2f} on average, {rows.max()} at most), contacts per particle {contacts_pp:.2f}")
-    print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s")
+    print(f"compile + first step: {compile_s:.1f} s; expansion + settling: {prep_s:.1f} s; balls moved into cell "
+          f"order {sim.reorderer.reorders} times ({'given shuffled' if args.shuffle else 'given in lattice order'})")
     print(f"per step {step_ms:.3f} ms (median of {chunks} chunks; best {best / args.steps * 1e3:.3f} ms) over "
           f"{args.steps} steps, {rebuilds} rebuilds")
     print(f"  one direct launch of the step kernel (Python argument handling included; steps run as graph "

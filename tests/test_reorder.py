@@ -1,0 +1,240 @@
+"""Balls moved into cell order (tdem.reorder): the same physics, the balls seen by their ids.
+
+The oracle for every test is the same simulation with the balls left where
+they were given. Moving them changes the order of the gather's sums, so the
+two agree to round-off, not bit for bit: a ball's position to well under a
+nanometre after a few hundred steps, where a ball mixed up with another or a
+history lost or carried with the wrong sign is off by micrometres to
+millimetres (the tolerances below are justified where they are set).
+"""
+
+import numpy as np
+import pytest
+
+import scenes
+from tdem import reorder
+from tdem.storage import X
+
+SPACING = 1.32e-3  # [m] the lattice the bed starts on: with the jitter, no overlaps at radii up to 0.63 mm
+SIDE = 12  # sites per axis
+BALLS = 1400  # more than reorder.REORDER_MIN_BALLS
+
+
+def bed_toml(shuffled: bool, seed: int = 5) -> str:
+    """BALLS balls on random sites of a jittered lattice in a box of six walls, falling under strong
+    gravity (rolling resistance, friction and damping on: every history the list carries), given in
+    lattice order or shuffled."""
+    rng = np.random.default_rng(seed)
+    axis = (np.arange(SIDE) + 0.5) * SPACING
+    sites = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    chosen = np.sort(rng.permutation(len(sites))[:BALLS])
+    position = sites[chosen] + rng.uniform(-0.02, 0.02, (BALLS, 3)) * SPACING
+    radius = rng.uniform(0.5e-3, 0.62e-3, BALLS)
+    velocity = rng.normal(0.0, 0.2, (BALLS, 3))
+    if shuffled:
+        order = rng.permutation(BALLS)
+        position, radius, velocity = position[order], radius[order], velocity[order]
+    side = SIDE * SPACING
+    balls = [scenes.ball(x, r, v) for x, r, v in zip(position, radius, velocity)]
+    facets = [scenes.facet(f"wall{k}", point, normal) for k, (point, normal) in enumerate([
+        ((0, 0, 0), (0, 0, 1)), ((0, 0, side), (0, 0, -1)), ((0, 0, 0), (1, 0, 0)),
+        ((side, 0, 0), (-1, 0, 0)), ((0, 0, 0), (0, 1, 0)), ((0, side, 0), (0, -1, 0))])]
+    fam = scenes.family(emod=1.0e6, fric=0.5, rr_fric=0.2, dp_nratio=0.2, dp_sratio=0.2, dp_mode=0)
+    return scenes.scene_toml(balls, facets, dt=5.0e-6, gravity=(0.0, 0.0, -300.0), damping=0.3, ball_ball=fam,
+                             ball_facet=scenes.family(emod=2.0e6, fric=0.3, rr_fric=0.1, dp_nratio=0.2,
+                                                      dp_sratio=0.2),
+                             neighbors=dict(skin=0.1e-3))
+
+
+def left_in_place(sim):
+    """``sim`` with its balls never moved (the oracle)."""
+    sim.reorderer.decayed = lambda *args: False
+    return sim
+
+
+def jump_fraction(sim) -> float:
+    """Fraction of consecutive balls on the device farther apart than reorder's jump."""
+    x = sim.state.pv.to_numpy()[X, : sim.model.ball_count]
+    gap = np.linalg.norm(np.diff(x, axis=0), axis=1)
+    return float(np.mean(gap > reorder.JUMP_CELLS * sim.search.min_cell))
+
+
+def contact_pairs(sim) -> dict:
+    """{(lower id, higher id): contact force on the higher id} of the ball-ball contacts."""
+    owner, partner, slot = sim.state.live_pairs()
+    force = sim.state.slots.force.to_numpy()[slot]
+    out = {}
+    for i, j, f in zip(owner, partner, force):
+        out[(min(i, j), max(i, j))] = f if j > i else -f
+    return out
+
+
+@pytest.fixture(scope="module")
+def shuffled_runs():
+    """The shuffled bed 800 steps with its balls moved, twice, and left in place."""
+    runs = []
+    for oracle in (False, False, True):
+        _, sim = scenes.build(bed_toml(shuffled=True))
+        if oracle:
+            left_in_place(sim)
+        sim.step(800)
+        runs.append(sim)
+    return runs
+
+
+def test_a_shuffled_bed_is_moved_into_cell_order_once(shuffled_runs):
+    moved, _, oracle = shuffled_runs
+    assert oracle.reorderer.reorders == 0 and jump_fraction(oracle) > 0.9  # a random order: nearly all jump
+    assert moved.reorderer.reorders == 1  # at the first rebuild, and it stays in order
+    assert moved.search.rebuild_count > 1
+    assert jump_fraction(moved) < reorder.DECAYED_FRACTION / 2  # far from decayed: no second move
+    ids = moved.state.order.ids
+    assert sorted(ids) == list(range(BALLS)) and not np.array_equal(ids, np.arange(BALLS))
+
+
+def test_a_bed_in_lattice_order_is_left_in_place():
+    _, sim = scenes.build(bed_toml(shuffled=False))
+    sim.step(50)
+    assert sim.search.rebuild_count >= 1 and sim.reorderer.reorders == 0 and sim.state.order.ids is None
+    assert jump_fraction(sim) < reorder.DECAYED_FRACTION / 2
+
+
+def test_moved_balls_keep_their_ids_and_their_physics(shuffled_runs):
+    moved, _, oracle = shuffled_runs
+    # The balls fell about 0.5 mm: were an id mixed up, its ball would be off by about a spacing (1.3 mm).
+    start = scenes.build(bed_toml(shuffled=True))[1].state.position.to_numpy()
+    fallen = np.linalg.norm(oracle.state.position.to_numpy() - start, axis=1)
+    assert np.median(fallen) > 1.0e-4
+    # Round-off from sums taken in another order, grown over 800 steps of a collapsing bed: measured
+    # 2e-14 (positions) to 4e-12 (net forces) of each quantity's largest value; the bound is 1e-9.
+    for name in ("position", "velocity", "spin", "radius", "mass", "net_force", "facet_force", "facet_shear"):
+        a, b = getattr(moved.state, name).to_numpy(), getattr(oracle.state, name).to_numpy()
+        scale = np.abs(b).max()
+        assert np.abs(a - b).max() <= 1.0e-9 * scale, name
+    pairs_moved, pairs_oracle = contact_pairs(moved), contact_pairs(oracle)
+    assert len(pairs_oracle) > 200  # the bed has begun to pile up
+    assert pairs_moved.keys() == pairs_oracle.keys()
+    forces = np.array([pairs_moved[k] for k in pairs_oracle]), np.array(list(pairs_oracle.values()))
+    assert np.abs(forces[0] - forces[1]).max() <= 1.0e-9 * np.abs(forces[1]).max()
+
+
+def test_moved_balls_are_bitwise_repeatable(shuffled_runs):
+    first, second, _ = shuffled_runs
+    a, b = first.export_arrays(), second.export_arrays()
+    assert a.keys() == b.keys() and "ball_order" in a
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+
+
+def test_a_restore_after_moving_continues_exactly(shuffled_runs):
+    moved = shuffled_runs[0]
+    arrays = moved.export_arrays()
+    _, copy = scenes.build(bed_toml(shuffled=True))
+    copy.import_arrays(arrays)
+    assert np.array_equal(copy.state.order.ids, moved.state.order.ids)
+    _, again = scenes.build(bed_toml(shuffled=True))
+    again.import_arrays(arrays)
+    for sim in (copy, again):
+        sim.step(100)
+    a, b = copy.export_arrays(), again.export_arrays()
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+    assert np.array_equal(copy.state.position.to_numpy()[:, 0] > 0, moved.state.position.to_numpy()[:, 0] > 0)
+
+
+# Two balls between two walls along x: they meet obliquely (a shear history and a rolling moment
+# build), part, bounce off the walls and meet again: in contact over steps 1409-1613 and 5849-6054.
+MOVES = (1500, 3500, 5950)  # during the first contact, between the two, during the second
+
+
+def pair_toml() -> str:
+    balls = [scenes.ball((-1.0e-3, 0.0, 0.0), 1.0e-3, (0.4, 0.0, 0.0), (0.0, 0.0, 30.0)),
+             scenes.ball((1.0e-3, 0.3e-3, 0.0), 0.8e-3, (-0.4, 0.0, 0.0), (5.0, 0.0, -20.0))]
+    facets = [scenes.facet("left", (-2.05e-3, 0, 0), (1, 0, 0)), scenes.facet("right", (1.85e-3, 0, 0), (-1, 0, 0))]
+    fam = scenes.family(emod=2.0e7, kratio=1.5, fric=0.4, rr_fric=0.3, dp_nratio=0.1, dp_sratio=0.1, dp_mode=0)
+    return scenes.scene_toml(balls, facets, dt=2.0e-7, ball_ball=fam, ball_facet=scenes.family(emod=2.0e7),
+                             neighbors=dict(skin=0.2e-3))
+
+
+def test_a_contact_formed_broken_and_formed_again_across_moves_keeps_its_history():
+    """The pair's roles swap at each move (device index 0 then holds ball 1), so the carried shear
+    spring and rolling moment must change sign; a move falls in each contact and one between them."""
+    _, oracle = scenes.build(pair_toml())
+    _, moved = scenes.build(pair_toml())
+    swap = np.array([1, 0])
+    in_contact, shear = [], []
+    for step in range(1, 7001):
+        for sim in (oracle, moved):
+            sim.step(1)
+        if step in MOVES:
+            assert moved.reorder(swap)
+        in_contact.append(oracle.contact_count() == 1)
+        assert moved.contact_count() == oracle.contact_count(), step
+        if in_contact[-1]:
+            shear.append(np.linalg.norm(oracle.state.slots.shear.to_numpy()[0]))
+        if step % 50 == 0 or step - 1 in MOVES:
+            # Round-off only (the pair is evaluated from the other ball's side): 1e-9 of each scale.
+            for name in ("position", "velocity", "spin", "net_force"):
+                a, b = getattr(moved.state, name).to_numpy(), getattr(oracle.state, name).to_numpy()
+                assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), (name, step)
+    edges = np.flatnonzero(np.diff(np.array(in_contact, int))) + 2  # the first step of each change
+    assert edges.tolist() == [1409, 1613, 5849, 6054]
+    assert min(shear) > 0.0  # the shear spring was loaded throughout both contacts
+    assert moved.state.order.ids.tolist() == [1, 0]  # three swaps
+
+
+def test_the_list_grows_after_a_move_and_keeps_its_history():
+    """A list given room for one partner a ball (the move comes at the first rebuild) overflows as
+    the bed piles up: it grows, and the history goes with it."""
+    sims = []
+    for oracle in (False, True):
+        _, sim = scenes.build(bed_toml(shuffled=True), overrides=["neighbors.slots=1"])
+        if oracle:
+            left_in_place(sim)
+        sim.step(1)
+        first = sim.state.slots.capacity
+        sim.step(799)
+        assert sim.state.slots.capacity > first  # grown after the move
+        sims.append(sim)
+    moved, oracle = sims
+    assert moved.reorderer.reorders == 1
+    for name in ("position", "velocity", "spin", "net_force"):
+        a, b = getattr(moved.state, name).to_numpy(), getattr(oracle.state, name).to_numpy()
+        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), name
+    assert contact_pairs(moved).keys() == contact_pairs(oracle).keys()
+
+
+def test_a_specimen_moved_mid_shear_continues_alike():
+    """A tiny specimen mid-shear (pebble rings free, caps as planes, bottom cap moving, top cap servoed)
+    continued 300 steps with its balls moved into a random order and left in place: the pebbles, the
+    rings and the planes' per-ball history follow the balls."""
+    from test_vulkan import TINY
+    from tdem import config, specimen, stages
+
+    cfg = config.load_text(TINY)
+    sim, spec = specimen.build_specimen(cfg)
+    run = stages.Run(sim=sim, sinks=[], stage_names=("generate", "settle", "shear"), config=cfg, specimen=spec)
+    stages.run_stages(run, stages.build_stages(cfg))
+    start = sim.export_arrays()
+    results = []
+    for move in (True, False):
+        other, _ = specimen.build_specimen(cfg)
+        other.import_arrays(start)
+        if move:
+            assert other.reorder(np.random.default_rng(3).permutation(other.model.ball_count))
+        else:
+            left_in_place(other)
+        other.step(300)
+        out = other.export_arrays()
+        out["facet_loads"] = other.facet_loads()
+        out["cap_state"] = np.array(other.cap_state(specimen.CAP_TOP, specimen.CAP_BOTTOM))
+        out["pairs"] = contact_pairs(other)
+        results.append(out)
+    moved, oracle = results
+    assert not np.array_equal(oracle["ring_position"], start["ring_position"])  # the rings moved
+    assert "ball_order" in moved and "ball_order" not in oracle
+    for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
+                 "cap_state", "facet_shear", "facet_active"):
+        a, b = moved[name], oracle[name]
+        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), name
+    assert moved["pairs"].keys() == oracle["pairs"].keys()
