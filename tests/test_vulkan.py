@@ -133,3 +133,38 @@ def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
                  "cap_state", "slots_shear", "slots_roll"):
         assert_close(cpu[name], gpu[name], name)
     assert np.array_equal(cpu["slots_active"] * scenes.listed_slots(cpu), gpu["slots_active"] * scenes.listed_slots(gpu))
+
+
+MOVE_WORKER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    sys.path.insert(0, sys.argv[2])
+    from tdem import runtime
+    runtime.init(sys.argv[1])
+    import scenes
+    from test_reorder import bed_toml
+    _, sim = scenes.build(bed_toml(shuffled=True))
+    sim.step(60)
+    np.savez(sys.argv[3], position=sim.state.position.to_numpy(), spin=sim.state.spin.to_numpy(),
+             reorders=sim.reorderer.reorders, ids=sim.state.order.ids)
+""")
+
+
+def test_a_shuffled_bed_is_moved_alike_on_vulkan(vulkan, tmp_path):
+    """tdem.reorder's count of jumps (an integer atomic) runs on the GPU path: the shuffled bed of
+    tests/test_reorder.py is moved at its first rebuild on both arches, into the same order, and
+    its 60 steps agree."""
+    worker = tmp_path / "move.py"
+    worker.write_text(MOVE_WORKER)
+    results = {}
+    for arch in ("cpu", "vulkan"):
+        out = tmp_path / f"{arch}.npz"
+        proc = subprocess.run([sys.executable, str(worker), arch, str(scenes.__file__).rsplit("/", 1)[0], str(out)],
+                              capture_output=True, text=True, timeout=1200)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        results[arch] = dict(np.load(out))
+    cpu, gpu = results["cpu"], results["vulkan"]
+    assert int(cpu["reorders"]) == int(gpu["reorders"]) == 1
+    assert np.array_equal(cpu["ids"], gpu["ids"])
+    for name in ("position", "spin"):
+        assert_close(cpu[name], gpu[name], name)
