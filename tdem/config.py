@@ -113,6 +113,9 @@ class NeighborConfig:
     skin: float = _f(0.0, min=0.0, doc="Verlet skin [m]; 0 picks 0.2 x the smallest ball radius")
     slots: int = _f(0, min=0, doc="initial neighbour-list capacity per ball (the list holds this times the ball count "
                                       "slots and grows on overflow); 0 = 6")
+    reorder: bool = _f(True, doc="at a rebuild, move the balls into cell order in memory when their order has decayed "
+                                 "(balls given in any order step up to 2x slower; results are kept by ball id); "
+                                 "false keeps them in the order given")
 
 
 @dataclass(frozen=True, kw_only=True)

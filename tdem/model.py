@@ -56,7 +56,7 @@ class Model:
                  family_params: np.ndarray, facet_names: tuple[str, ...],
                  facet_normal: np.ndarray, dt: float, gravity: np.ndarray, local_damping: float, skin: float,
                  initial_slots: int, rings: "RingGeometry | None" = None, grips=None,
-                 law_names: tuple[str, str, str] = ("rrlinear",) * 3):
+                 law_names: tuple[str, str, str] = ("rrlinear",) * 3, reorder: bool = True):
         self.ball_count = int(ball_count)
         self.initial_radius = np.asarray(radius, np.float64)
         self.initial_mass = np.asarray(mass, np.float64)
@@ -69,6 +69,7 @@ class Model:
         self.local_damping = float(local_damping)
         self.skin = float(skin)
         self.initial_slots = int(initial_slots)
+        self.reorder = bool(reorder)  # tdem.reorder may move the balls into cell order
         self.rings = rings
         self.law_names = tuple(law_names)
         self.law_key = ",".join(self.law_names)  # the step kernel's template argument (tdem.laws.family_laws)
@@ -153,6 +154,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         local_damping=config.damping.local,
         skin=config.neighbors.skin or default_skin(ball_radius),
         initial_slots=config.neighbors.slots or INITIAL_SLOTS_PER_BALL,
+        reorder=config.neighbors.reorder,
         rings=rings,
         grips=grips,
     )

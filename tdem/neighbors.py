@@ -84,7 +84,8 @@ class ContactSlots:
         return self.active.to_numpy()[: self.used()] == 1
 
     def live_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ball, partner, slot) of each slot in contact, in slot order."""
+        """(ball, partner, slot) of each slot in contact, in slot order, by device index
+        (State.live_pairs gives the balls' ids)."""
         index = np.flatnonzero(self.live())
         si = self.si.to_numpy()
         return si[index, OWNER], si[index, PARTNER], index

@@ -141,9 +141,9 @@ class Simulation:
 
     def rebuild(self) -> None:
         """Rebuild the neighbour list now, carrying contact history across; first move the balls into
-        cell order if their order has decayed (tdem.reorder)."""
+        cell order if their order has decayed (tdem.reorder; not with neighbors.reorder = false)."""
         s, m = self.state, self.model
-        if self.reorderer.decayed(s.pv, m.ball_count, self.search.min_cell):
+        if m.reorder and self.reorderer.decayed(s.pv, m.ball_count, self.search.min_cell):
             self.reorderer.apply(s, self.search.min_cell)
         s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse)
         integrate.copy_positions(s.pv, m.particle_count)

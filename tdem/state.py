@@ -88,7 +88,7 @@ class State:
 
     def ball_arrays(self) -> list:
         """(array, axis) of every device array indexed by ball (particles, balls first), in the State and
-        its boundaries: what moves with the balls (tdem.reorder; the contact list is moved apart)."""
+        its boundaries: what moves with the balls (tdem.reorder, which rewrites the contact list itself)."""
         return [(self.pv, 1), (self.ps, 1)] + [entry for boundary in self.boundaries for entry in boundary.ball_arrays()]
 
     def live_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -109,6 +109,7 @@ class View:
         self._vector = isinstance(array, ti.lang.matrix.VectorNdarray)
 
     def _ordered(self) -> BallOrder | None:
+        """The order this view maps balls by, or None (not per ball, or the balls are in id order)."""
         return self.order if self.per_ball and self.order is not None and self.order.ids is not None else None
 
     def _index(self):

@@ -20,7 +20,7 @@ SIDE = 12  # sites per axis
 BALLS = 1400  # more than reorder.REORDER_MIN_BALLS
 
 
-def bed_toml(shuffled: bool, seed: int = 5) -> str:
+def bed_toml(shuffled: bool, seed: int = 5, *, steps: int = 1, record_every: int = 1) -> str:
     """BALLS balls on random sites of a jittered lattice in a box of six walls, falling under strong
     gravity (rolling resistance, friction and damping on: every history the list carries), given in
     lattice order or shuffled."""
@@ -43,7 +43,7 @@ def bed_toml(shuffled: bool, seed: int = 5) -> str:
     return scenes.scene_toml(balls, facets, dt=5.0e-6, gravity=(0.0, 0.0, -300.0), damping=0.3, ball_ball=fam,
                              ball_facet=scenes.family(emod=2.0e6, fric=0.3, rr_fric=0.1, dp_nratio=0.2,
                                                       dp_sratio=0.2),
-                             neighbors=dict(skin=0.1e-3))
+                             neighbors=dict(skin=0.1e-3), steps=steps, record_every=record_every)
 
 
 def left_in_place(sim):
@@ -209,7 +209,7 @@ def test_a_specimen_moved_mid_shear_continues_alike():
     continued 300 steps with its balls moved into a random order and left in place: the pebbles, the
     rings and the planes' per-ball history follow the balls."""
     from test_vulkan import TINY
-    from tdem import config, specimen, stages
+    from tdem import config, observe, specimen, stages
 
     cfg = config.load_text(TINY)
     sim, spec = specimen.build_specimen(cfg)
@@ -229,6 +229,7 @@ def test_a_specimen_moved_mid_shear_continues_alike():
         out["facet_loads"] = other.facet_loads()
         out["cap_state"] = np.array(other.cap_state(specimen.CAP_TOP, specimen.CAP_BOTTOM))
         out["pairs"] = contact_pairs(other)
+        out["snapshot"] = observe.read_snapshot(other)
         results.append(out)
     moved, oracle = results
     assert not np.array_equal(oracle["ring_position"], start["ring_position"])  # the rings moved
@@ -238,3 +239,56 @@ def test_a_specimen_moved_mid_shear_continues_alike():
         a, b = moved[name], oracle[name]
         assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), name
     assert moved["pairs"].keys() == oracle["pairs"].keys()
+    # What a record writes (observe.read_snapshot): every contact by ball id, the ball-ball ones with
+    # their force on the higher id and their point, the wall ones (pebbles, caps) with theirs.
+    snaps = [result["snapshot"] for result in (moved, oracle)]
+    balls, walls = [], []
+    for snap in snaps:
+        flip = np.where(snap.contact_j > snap.contact_i, 1.0, -1.0)[:, None]
+        balls.append({(min(i, j), max(i, j)): np.concatenate([f, p]) for i, j, f, p in
+                      zip(snap.contact_i, snap.contact_j, snap.contact_force * flip, snap.contact_point)})
+        walls.append({(i, k, w): np.concatenate([f, p]) for i, k, w, f, p in
+                      zip(snap.wall_ball, snap.wall_kind, snap.wall_index, snap.wall_force, snap.wall_point)})
+    for got, want in ((balls[0], balls[1]), (walls[0], walls[1])):
+        assert got.keys() == want.keys() and len(want) > 20
+        a, b = np.array([got[k] for k in want]), np.array(list(want.values()))
+        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max()
+    assert np.array_equal(snaps[0].radius, snaps[1].radius)
+
+
+def two_stage_run_toml() -> str:
+    """The shuffled bed as a run of two named cycle stages, recording every 100 steps."""
+    text = bed_toml(shuffled=True, steps=300, record_every=100)
+    return text.replace('kind = "cycle"', 'kind = "cycle"\nname = "fall"') + (
+        '\n[[stages]]\nkind = "cycle"\nname = "more"\nsteps = 300\nrecord_every = 100\n')
+
+
+@pytest.mark.slow
+def test_a_run_of_moved_balls_writes_them_by_id_and_continues_from_its_stage_end(tmp_path):
+    """tdem run on the shuffled bed, with its balls moved and with neighbors.reorder = false: the
+    trajectories, by ball id, agree; a run --from the moved run's first stage end (a checkpoint
+    holding the order) repeats its second stage bit for bit."""
+    import subprocess
+    import sys
+
+    import h5py
+
+    case = tmp_path / "bed.toml"
+    case.write_text(two_stage_run_toml())
+
+    def run(out, *extra):
+        proc = subprocess.run([sys.executable, "-m", "tdem.cli", "run", str(case), "--out", str(out), *extra],
+                              capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return h5py.File(out / "results.h5", "r")
+
+    moved, left = run(tmp_path / "moved"), run(tmp_path / "left", "--set", "neighbors.reorder=false")
+    again = run(tmp_path / "again", "--from", str(tmp_path / "moved"), "--stage", "fall")
+    with moved, left, again:
+        a, b = moved["trajectory"]["position"][()], left["trajectory"]["position"][()]
+        assert a.shape == (7, BALLS, 3)  # the initial state, then every 100 of 600 steps
+        assert np.linalg.norm(a[-1] - a[0], axis=1).max() > 1.0e-4  # the bed fell
+        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max()  # by id: round-off only (see above)
+        for name in ("position", "velocity", "angular_velocity"):
+            tail = moved["trajectory"][name][()][-3:]
+            assert again["trajectory"][name][()][-3:].tobytes() == tail.tobytes(), name

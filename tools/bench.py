@@ -23,7 +23,7 @@ import numpy as np
 from tdem.config import ARCHES, WAIT_POLICIES
 
 
-def build_config_text(box: float, height: float) -> str:
+def build_config_text(box: float, height: float, reorder: bool = True) -> str:
     facets = []
     for name, point, normal in (("x_low", (-box / 2, 0, 0), (1, 0, 0)), ("x_high", (box / 2, 0, 0), (-1, 0, 0)),
                                 ("y_low", (0, -box / 2, 0), (0, 1, 0)), ("y_high", (0, box / 2, 0), (0, -1, 0)),
@@ -46,6 +46,7 @@ fric = 0.9
 rr_fric = 0.2
 [neighbors]
 skin = 2.0e-4
+reorder = {"true" if reorder else "false"}
 [[stages]]
 kind = "cycle"
 steps = 1
@@ -56,11 +57,11 @@ EXPANSION_INCREMENTS = 6  # radius expansion of the lattice in this many increme
 EXPANSION_STEPS = 300  # ... each followed by this many steps
 
 
-def build_bed(n: int, seed: int, settle: int, shuffle: bool = False):
+def build_bed(n: int, seed: int, settle: int, shuffle: bool = False, reorder: bool = True):
     """The bench's bed: n balls on a lattice in a box of six facets, expanded to porosity ~0.40 and
     settled under gravity for ``settle`` steps; with ``shuffle`` the balls are given in a random
     order (a packing listed in any order: tdem.reorder moves them into cell order at the first
-    rebuild). Returns (simulation, box side [m], compile seconds, preparation seconds). Taichi must
+    rebuild, unless ``reorder`` is False: neighbors.reorder). Returns (simulation, box side [m], compile seconds, preparation seconds). Taichi must
     be initialised."""
     from tdem import config, generate
     from tdem.model import build_model
@@ -73,7 +74,7 @@ def build_bed(n: int, seed: int, settle: int, shuffle: bool = False):
     domain = generate.Box((-box / 2, -box / 2, 0.0), (box / 2, box / 2, box))
     # Balls are placed here, not listed: build the sections without the whole-run checks.
     problems: list[str] = []
-    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box)), "", problems)
+    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box, reorder)), "", problems)
     assert not problems, problems
     scale = generate.initial_scale(radius, domain)
     position = generate.place_on_lattice(radius, domain, scale, rng)
@@ -109,7 +110,7 @@ def main() -> None:
     parser.add_argument("--shuffle", action="store_true",
                         help="give the balls in a random order (tdem.reorder moves them into cell order)")
     parser.add_argument("--no-reorder", action="store_true",
-                        help="keep the balls in the order given (tdem.reorder off: what a random order costs)")
+                        help="keep the balls in the order given (neighbors.reorder = false: what a random order costs)")
     parser.add_argument("--chunks", type=int, default=10, help="timed chunks; the median and the best are reported")
     parser.add_argument("--profile", action="store_true",
                         help="also print Taichi's kernel profiler table for the timed steps (device time per task)")
@@ -125,11 +126,7 @@ def main() -> None:
 def timed_run(args) -> None:
     import taichi as ti
 
-    if args.no_reorder:
-        from tdem import reorder
-
-        reorder.REORDER_MIN_BALLS = 2**62  # no bed is large enough
-    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle, args.shuffle)
+    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle, args.shuffle, not args.no_reorder)
 
     n = args.n
     contacts_pp = 2.0 * sim.contact_count() / n
