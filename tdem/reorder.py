@@ -20,7 +20,8 @@ boundary's ``ball_arrays``), and the contact list is rewritten with the
 new indices, each pair's history kept (negated where the pair's two balls
 swap roles: the history is the load on the pair's second piece). Host code
 sees balls by their ids throughout: the State's ball views map them
-(tdem.storage.BallOrder), and checkpoints hold the order.
+(tdem.storage.BallOrder), and checkpoints hold the order. ``neighbors.reorder
+= false`` (Model.reorder) keeps the balls in the order given.
 """
 
 
