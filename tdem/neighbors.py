@@ -384,7 +384,8 @@ class NeighborSearch:
         self._row_blocks = None  # block totals of the rows' prefix sum
         self.rebuild_count = 0
 
-    def _layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
+    def layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
+        """(origin (3,) [m], cell size [m], cells per axis (3,)) of the grid for the positions now."""
         bounding_box(pv, self.particle_count, self._box)
         box = self._box.to_numpy()
         if not np.all(np.isfinite(box)):
@@ -394,14 +395,15 @@ class NeighborSearch:
         dims = np.maximum(np.floor(extent / cell_size).astype(np.int64) + 1, 1)
         return box[:3], cell_size, dims
 
-    def rebuild(self, pv, ps, ball_count: int, slots: ContactSlots,
-                reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
+    def rebuild(self, pv, ps, ball_count: int, slots: ContactSlots, reverse: ReverseList,
+                layout: tuple | None = None) -> tuple[ContactSlots, ReverseList]:
         """Rebuild ``slots`` in place (history carried over) and its reverse list; return them, or
         larger ones where they overflowed.
 
-        pv, ps: the State's packed particle vectors and scalars (positions pv[X, :], radii ps[RADIUS, :]).
+        pv, ps: the State's packed particle vectors and scalars (positions pv[X, :], radii ps[RADIUS, :]);
+        layout: ``layout(pv)`` when the caller has it already.
         """
-        origin, cell_size, dims = self._layout(pv)
+        origin, cell_size, dims = self.layout(pv) if layout is None else layout
         cell_count = int(np.prod(dims))
         if self.grid is None or self.grid.cell_count < cell_count:
             self.grid = CellGrid(self.particle_count, max(cell_count, 2 * (self.grid.cell_count if self.grid else 0)))

@@ -8,20 +8,24 @@ Performance). Generation places balls in lattice order and a simple shear
 keeps them there, but a run of balls listed in any order, or a flow that
 mixes them, loses it.
 
-At each neighbour rebuild (tdem.simulation.Simulation.rebuild) one kernel
-counts the consecutive balls that sit more than JUMP_CELLS neighbour cells
-apart. When more than DECAYED_FRACTION of them do (a bed in lattice or cell
-order: a few per cent; a random order: nearly all), the balls are moved into
-cell order before the list is rebuilt: the neighbour grid's cells z-major and
-serpentine, and in a cell the balls in their current order (a stable sort), so the order is a
-pure function of the state and runs stay bitwise repeatable. Every array
-indexed by ball moves with the balls (the State's particle arrays, each
-boundary's ``ball_arrays``), and the contact list is rewritten with the
-new indices, each pair's history kept (negated where the pair's two balls
-swap roles: the history is the load on the pair's second piece). Host code
-sees balls by their ids throughout: the State's ball views map them
-(tdem.storage.BallOrder), and checkpoints hold the order. ``neighbors.reorder
-= false`` (Model.reorder) keeps the balls in the order given.
+At each neighbour rebuild (tdem.simulation.Simulation.rebuild) of a bed that
+lists at least MIN_PAIRS_PER_BALL partners a ball (a dense packing lists
+three or more; a sparse cloud has too few contacts for their order to
+matter), one kernel counts the jumps: consecutive balls more than JUMP_CELLS
+neighbour cells apart. With more than JUMP_FRACTION of them (a random order:
+nearly all; a bed in lattice order, whatever its axes' order: the paper case
+has 11-13 % from generation to 40 % shear) the order has decayed, and the
+balls are moved into the neighbour grid's cell order (z-major) before the
+list is rebuilt, a cell's balls in their current order (a stable sort), so
+the order is a pure function of the state and runs stay bitwise repeatable.
+Every array indexed by ball moves with the balls (the State's
+particle arrays, each boundary's ``ball_arrays``), and the contact list is
+rewritten with the new indices, each pair's history kept (negated where the
+pair's two balls swap roles: the history is the load on the pair's second
+piece). Host code sees balls by their ids throughout: the State's ball views
+map them (tdem.storage.BallOrder), and checkpoints hold the order.
+``neighbors.reorder = false`` (Model.reorder) keeps the balls in the order
+given.
 """
 
 
@@ -33,8 +37,9 @@ from .neighbors import ACTIVE, OWNER, PARTNER, ROLL, SHEAR
 from .storage import I1, V2, X, scalars
 
 REORDER_MIN_BALLS = 1024  # smaller beds fit in the caches whatever their order
-JUMP_CELLS = 2.0  # consecutive balls farther apart than this many neighbour cells are a jump ...
-DECAYED_FRACTION = 0.5  # ... and the order has decayed when more than this fraction of them jump
+MIN_PAIRS_PER_BALL = 1.0  # sparser beds (listed pairs per ball in the list being replaced) are left as they are
+JUMP_CELLS = 2.0  # the next ball farther than this many neighbour cells away is a jump ...
+JUMP_FRACTION = 0.5  # ... and the order has decayed with more jumps than this fraction of the balls
 
 
 @ti.kernel
@@ -47,25 +52,27 @@ def count_jumps(pv: V2, ball_count: ti.i32, jump: ti.f64, out: I1):
 
 
 class Reorderer:
-    """Decides at each rebuild whether the balls' order has decayed, and moves them into cell order."""
+    """Decides at each rebuild whether the balls' order has decayed, and moves them into cell order.
+    ``layout`` is the neighbour grid's (NeighborSearch.layout: origin, cell size, cells per axis)."""
 
     def __init__(self):
         self._count = scalars(ti.i32, 1)
         self.reorders = 0  # how many times this simulation moved its balls
 
-    def decayed(self, pv, ball_count: int, cell_size: float) -> bool:
-        """True when the balls should be moved into cell order before this rebuild."""
-        if ball_count < REORDER_MIN_BALLS:
+    def decayed(self, pv, slots, ball_count: int, layout) -> bool:
+        """True when the balls should be moved into cell order before this rebuild (``slots``: the
+        list it replaces)."""
+        if ball_count < REORDER_MIN_BALLS or slots.used() < MIN_PAIRS_PER_BALL * ball_count:
             return False
-        count_jumps(pv, ball_count, JUMP_CELLS * cell_size, self._count)
-        return read(self._count, 0) > DECAYED_FRACTION * (ball_count - 1)
+        count_jumps(pv, ball_count, JUMP_CELLS * layout[1], self._count)
+        return read(self._count, 0) > JUMP_FRACTION * (ball_count - 1)
 
-    def apply(self, state, cell_size: float, permutation: np.ndarray | None = None) -> bool:
+    def apply(self, state, layout, permutation: np.ndarray | None = None) -> bool:
         """Move the balls into cell order (or into ``permutation``: device index d then holds the ball
         now at permutation[d]); False when they already are."""
         b = state.order.ball_count
         if permutation is None:
-            permutation = cell_order(state.pv.to_numpy()[X, :b], cell_size)
+            permutation = cell_order(state.pv.to_numpy()[X, :b], *layout)
         permutation = np.asarray(permutation, np.int64)
         if np.array_equal(permutation, np.arange(b)):
             return False
@@ -82,19 +89,16 @@ class Reorderer:
         return True
 
 
-def cell_order(position: np.ndarray, cell_size: float) -> np.ndarray:
-    """(B,) the balls in cell order: cells of ``cell_size`` from the lowest corner, z-major and
-    serpentine (each row of cells runs back along x from where the last one ended, each layer
-    back along y), so that consecutive cells always touch; a cell's balls in their current order."""
-    if len(position) == 0:
-        return np.zeros(0, np.int64)
-    cell = np.floor((position - position.min(axis=0)) / cell_size).astype(np.int64)
-    nx, ny, _ = cell.max(axis=0) + 1
-    cx, cy, cz = cell.T
-    cy = np.where(cz % 2 == 0, cy, ny - 1 - cy)
-    row = cz * ny + cy
-    cx = np.where(row % 2 == 0, cx, nx - 1 - cx)
-    return np.argsort(row * nx + cx, kind="stable")
+def cell_index_of(position: np.ndarray, origin, cell_size: float, dims) -> np.ndarray:
+    """(B,) each position's cell of the grid, z-major (tdem.neighbors.cell_index, on the host)."""
+    dims = np.asarray(dims, np.int64)
+    cell = np.clip(np.floor((position - np.asarray(origin)) / cell_size).astype(np.int64), 0, dims - 1)
+    return (cell[:, 2] * dims[1] + cell[:, 1]) * dims[0] + cell[:, 0]
+
+
+def cell_order(position: np.ndarray, origin, cell_size: float, dims) -> np.ndarray:
+    """(B,) the balls in cell order (the grid's, z-major), a cell's balls in their current order."""
+    return np.argsort(cell_index_of(position, origin, cell_size, dims), kind="stable")
 
 
 def permute_axis(array, axis: int, permutation: np.ndarray, ball_count: int) -> None:

@@ -143,9 +143,10 @@ class Simulation:
         """Rebuild the neighbour list now, carrying contact history across; first move the balls into
         cell order if their order has decayed (tdem.reorder; not with neighbors.reorder = false)."""
         s, m = self.state, self.model
-        if m.reorder and self.reorderer.decayed(s.pv, m.ball_count, self.search.min_cell):
-            self.reorderer.apply(s, self.search.min_cell)
-        s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse)
+        layout = self.search.layout(s.pv)  # moving the balls leaves it as it is
+        if m.reorder and self.reorderer.decayed(s.pv, s.slots, m.ball_count, layout):
+            self.reorderer.apply(s, layout)
+        s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse, layout)
         integrate.copy_positions(s.pv, m.particle_count)
         planes = s.planes
         boundaries.mark_near_planes(s.pv, s.ps, planes.fg, planes.fa, planes.near, m.ball_count, m.facet_count,
@@ -157,7 +158,7 @@ class Simulation:
         """Move the balls into cell order now (or into ``permutation``, device index d then holding the
         ball now at permutation[d]) and rebuild the list; False when they already were. Results are
         the same physics, not the same bits: the sums run in another order."""
-        moved = self.reorderer.apply(self.state, self.search.min_cell, permutation)
+        moved = self.reorderer.apply(self.state, self.search.layout(self.state.pv), permutation)
         if moved:
             self.rebuild()
         return moved

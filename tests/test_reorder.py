@@ -15,21 +15,22 @@ import scenes
 from tdem import reorder
 from tdem.storage import X
 
-SPACING = 1.32e-3  # [m] the lattice the bed starts on: with the jitter, no overlaps at radii up to 0.63 mm
+SPACING = 1.32e-3  # [m] the lattice the bed starts on: with the jitter, no overlaps at radii up to 0.647 mm
 SIDE = 12  # sites per axis
 BALLS = 1400  # more than reorder.REORDER_MIN_BALLS
 
 
 def bed_toml(shuffled: bool, seed: int = 5, *, steps: int = 1, record_every: int = 1) -> str:
-    """BALLS balls on random sites of a jittered lattice in a box of six walls, falling under strong
-    gravity (rolling resistance, friction and damping on: every history the list carries), given in
-    lattice order or shuffled."""
+    """BALLS balls on random sites of a jittered lattice in a box of six walls, nearly touching (the
+    list holds over one pair a ball from the start), falling under strong gravity (rolling
+    resistance, friction and damping on: every history the list carries), given in lattice order or
+    shuffled."""
     rng = np.random.default_rng(seed)
     axis = (np.arange(SIDE) + 0.5) * SPACING
     sites = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
     chosen = np.sort(rng.permutation(len(sites))[:BALLS])
-    position = sites[chosen] + rng.uniform(-0.02, 0.02, (BALLS, 3)) * SPACING
-    radius = rng.uniform(0.5e-3, 0.62e-3, BALLS)
+    position = sites[chosen] + rng.uniform(-0.01, 0.01, (BALLS, 3)) * SPACING
+    radius = rng.uniform(0.58e-3, 0.63e-3, BALLS)
     velocity = rng.normal(0.0, 0.2, (BALLS, 3))
     if shuffled:
         order = rng.permutation(BALLS)
@@ -53,10 +54,17 @@ def left_in_place(sim):
 
 
 def jump_fraction(sim) -> float:
-    """Fraction of consecutive balls on the device farther apart than reorder's jump."""
+    """Fraction of consecutive balls on the device farther apart than reorder's jump (computed on
+    the host: the oracle of reorder.count_jumps)."""
     x = sim.state.pv.to_numpy()[X, : sim.model.ball_count]
     gap = np.linalg.norm(np.diff(x, axis=0), axis=1)
-    return float(np.mean(gap > reorder.JUMP_CELLS * sim.search.min_cell))
+    return float(np.mean(gap > reorder.JUMP_CELLS * sim.search.layout(sim.state.pv)[1]))
+
+
+def decayed_on_device(sim) -> bool:
+    """What a rebuild now would decide (a fresh Reorderer: the oracle's own is switched off)."""
+    return reorder.Reorderer().decayed(sim.state.pv, sim.state.slots, sim.model.ball_count,
+                                       sim.search.layout(sim.state.pv))
 
 
 def contact_pairs(sim) -> dict:
@@ -85,9 +93,11 @@ def shuffled_runs():
 def test_a_shuffled_bed_is_moved_into_cell_order_once(shuffled_runs):
     moved, _, oracle = shuffled_runs
     assert oracle.reorderer.reorders == 0 and jump_fraction(oracle) > 0.9  # a random order: nearly all jump
-    assert moved.reorderer.reorders == 1  # at the first rebuild, and it stays in order
-    assert moved.search.rebuild_count > 1
-    assert jump_fraction(moved) < reorder.DECAYED_FRACTION / 2  # far from decayed: no second move
+    assert decayed_on_device(oracle)
+    assert moved.reorderer.reorders == 1  # at the second rebuild (the first has no list to judge by)
+    assert moved.search.rebuild_count > 2
+    assert jump_fraction(moved) < reorder.JUMP_FRACTION / 2  # far from decayed: no second move
+    assert not decayed_on_device(moved)
     ids = moved.state.order.ids
     assert sorted(ids) == list(range(BALLS)) and not np.array_equal(ids, np.arange(BALLS))
 
@@ -96,7 +106,22 @@ def test_a_bed_in_lattice_order_is_left_in_place():
     _, sim = scenes.build(bed_toml(shuffled=False))
     sim.step(50)
     assert sim.search.rebuild_count >= 1 and sim.reorderer.reorders == 0 and sim.state.order.ids is None
-    assert jump_fraction(sim) < reorder.DECAYED_FRACTION / 2
+    assert jump_fraction(sim) < reorder.JUMP_FRACTION / 2
+
+
+def test_a_sparse_cloud_is_left_in_place():
+    """Balls far apart jump at every step of any order (empty cells lie between them), cell order
+    included, and have too few contacts for their order to matter: a cloud that lists fewer than
+    reorder.MIN_PAIRS_PER_BALL partners a ball is never moved (not at every rebuild)."""
+    rng = np.random.default_rng(2)
+    side = 0.2  # [m]: 1,100 balls of 0.5 mm, about 18 mm apart
+    position = rng.uniform(0.01, side - 0.01, (1100, 3))
+    balls = [scenes.ball(x, 0.5e-3, v) for x, v in zip(position, rng.normal(0.0, 20.0, (1100, 3)))]
+    _, sim = scenes.build(scenes.scene_toml(balls, dt=1.0e-6, neighbors=dict(skin=0.1e-3)))
+    sim.step(200)
+    assert sim.search.rebuild_count > 10  # fast balls, a thin skin: a rebuild every few steps
+    assert sim.reorderer.reorders == 0 and jump_fraction(sim) > 0.9
+    assert sim.state.slots.used() < reorder.MIN_PAIRS_PER_BALL * sim.model.ball_count
 
 
 def test_moved_balls_keep_their_ids_and_their_physics(shuffled_runs):
@@ -184,8 +209,8 @@ def test_a_contact_formed_broken_and_formed_again_across_moves_keeps_its_history
 
 
 def test_the_list_grows_after_a_move_and_keeps_its_history():
-    """A list given room for one partner a ball (the move comes at the first rebuild) overflows as
-    the bed piles up: it grows, and the history goes with it."""
+    """A list given room for one partner a ball overflows as the bed piles up, after the move at its
+    second rebuild: it grows, and the history goes with it."""
     sims = []
     for oracle in (False, True):
         _, sim = scenes.build(bed_toml(shuffled=True), overrides=["neighbors.slots=1"])
