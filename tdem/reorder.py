@@ -74,6 +74,8 @@ class Reorderer:
         if permutation is None:
             permutation = cell_order(state.pv.to_numpy()[X, :b], *layout)
         permutation = np.asarray(permutation, np.int64)
+        if permutation.shape != (b,) or not np.array_equal(np.sort(permutation), np.arange(b)):
+            raise ValueError(f"a ball permutation must hold each of 0 .. {b - 1} once")
         if np.array_equal(permutation, np.arange(b)):
             return False
         for array, axis in state.ball_arrays():

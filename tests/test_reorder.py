@@ -109,6 +109,14 @@ def test_a_bed_in_lattice_order_is_left_in_place():
     assert jump_fraction(sim) < reorder.JUMP_FRACTION / 2
 
 
+def test_a_move_into_what_is_not_a_permutation_is_refused():
+    _, sim = scenes.build(pair_toml())
+    for bad in ([0, 0], [0], [1, 2]):
+        with pytest.raises(ValueError, match="permutation"):
+            sim.reorder(np.array(bad))
+    assert not sim.reorder(np.array([0, 1])) and sim.state.order.ids is None  # already so: nothing moves
+
+
 def test_a_sparse_cloud_is_left_in_place():
     """Balls far apart jump at every step of any order (empty cells lie between them), cell order
     included, and have too few contacts for their order to matter: a cloud that lists fewer than
