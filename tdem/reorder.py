@@ -10,8 +10,8 @@ mixes them, loses it.
 
 At each neighbour rebuild (tdem.simulation.Simulation.rebuild) of a bed that
 lists at least MIN_PAIRS_PER_BALL partners a ball (a dense packing lists
-three or more; a sparse cloud has too few contacts for their order to
-matter), one kernel counts the jumps: consecutive balls more than JUMP_CELLS
+three or more, a sparse cloud next to none: too few contacts for their
+order to matter), one kernel counts the jumps: consecutive balls more than JUMP_CELLS
 neighbour cells apart. With more than JUMP_FRACTION of them (a random order:
 nearly all; a bed in lattice order, whatever its axes' order: the paper case
 has 11-13 % from generation to 40 % shear) the order has decayed, and the
@@ -37,7 +37,7 @@ from .neighbors import ACTIVE, OWNER, PARTNER, ROLL, SHEAR
 from .storage import I1, V2, X, scalars
 
 REORDER_MIN_BALLS = 1024  # smaller beds fit in the caches whatever their order
-MIN_PAIRS_PER_BALL = 1.0  # sparser beds (listed pairs per ball in the list being replaced) are left as they are
+MIN_PAIRS_PER_BALL = 0.5  # sparser beds (listed pairs per ball in the list being replaced) are left as they are
 JUMP_CELLS = 2.0  # the next ball farther than this many neighbour cells away is a jump ...
 JUMP_FRACTION = 0.5  # ... and the order has decayed with more jumps than this fraction of the balls
 

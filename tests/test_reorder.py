@@ -22,7 +22,7 @@ BALLS = 1400  # more than reorder.REORDER_MIN_BALLS
 
 def bed_toml(shuffled: bool, seed: int = 5, *, steps: int = 1, record_every: int = 1) -> str:
     """BALLS balls on random sites of a jittered lattice in a box of six walls, nearly touching (the
-    list holds over one pair a ball from the start), falling under strong gravity (rolling
+    list holds 0.8 pairs a ball from the start), falling under strong gravity (rolling
     resistance, friction and damping on: every history the list carries), given in lattice order or
     shuffled."""
     rng = np.random.default_rng(seed)

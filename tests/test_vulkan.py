@@ -146,7 +146,7 @@ MOVE_WORKER = textwrap.dedent("""
     _, sim = scenes.build(bed_toml(shuffled=True))
     sim.step(60)
     np.savez(sys.argv[3], position=sim.state.position.to_numpy(), spin=sim.state.spin.to_numpy(),
-             reorders=sim.reorderer.reorders, ids=sim.state.order.ids)
+             reorders=sim.reorderer.reorders, ids=np.arange(0) if sim.state.order.ids is None else sim.state.order.ids)
 """)
 
 
