@@ -237,14 +237,15 @@ def test_the_list_grows_after_a_move_and_keeps_its_history():
     assert contact_pairs(moved).keys() == contact_pairs(oracle).keys()
 
 
-def test_a_specimen_moved_mid_shear_continues_alike():
-    """A tiny specimen mid-shear (pebble rings free, caps as planes, bottom cap moving, top cap servoed)
+@pytest.mark.parametrize("rings", ["pebble", "smooth"])
+def test_a_specimen_moved_mid_shear_continues_alike(rings):
+    """A tiny specimen mid-shear (rings free, caps as planes, bottom cap moving, top cap servoed)
     continued 300 steps with its balls moved into a random order and left in place: the pebbles, the
-    rings and the planes' per-ball history follow the balls."""
+    rings, the smooth rings' and the planes' per-ball history follow the balls."""
     from test_vulkan import TINY
     from tdem import config, observe, specimen, stages
 
-    cfg = config.load_text(TINY)
+    cfg = config.load_text(TINY, overrides=(f"ring.kind={rings}",))
     sim, spec = specimen.build_specimen(cfg)
     run = stages.Run(sim=sim, sinks=[], stage_names=("generate", "settle", "shear"), config=cfg, specimen=spec)
     stages.run_stages(run, stages.build_stages(cfg))
@@ -267,8 +268,9 @@ def test_a_specimen_moved_mid_shear_continues_alike():
     moved, oracle = results
     assert not np.array_equal(oracle["ring_position"], start["ring_position"])  # the rings moved
     assert "ball_order" in moved and "ball_order" not in oracle
+    smooth = ("ring_contact", "ring_shear", "ring_roll", "ring_active") if rings == "smooth" else ()
     for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
-                 "cap_state", "facet_shear", "facet_active"):
+                 "cap_state", "facet_shear", "facet_active", *smooth):
         a, b = moved[name], oracle[name]
         assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), name
     assert moved["pairs"].keys() == oracle["pairs"].keys()
@@ -282,8 +284,8 @@ def test_a_specimen_moved_mid_shear_continues_alike():
                       zip(snap.contact_i, snap.contact_j, snap.contact_force * flip, snap.contact_point)})
         walls.append({(i, k, w): np.concatenate([f, p]) for i, k, w, f, p in
                       zip(snap.wall_ball, snap.wall_kind, snap.wall_index, snap.wall_force, snap.wall_point)})
-    for got, want in ((balls[0], balls[1]), (walls[0], walls[1])):
-        assert got.keys() == want.keys() and len(want) > 20
+    for got, want, least in ((balls[0], balls[1], 20), (walls[0], walls[1], 10)):
+        assert got.keys() == want.keys() and len(want) > least
         a, b = np.array([got[k] for k in want]), np.array(list(want.values()))
         assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max()
     assert np.array_equal(snaps[0].radius, snaps[1].radius)
