@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import scenes
+from test_vulkan import RTOL, assert_close  # each quantity within RTOL (1e-9) of its scale
 from tdem import reorder
 from tdem.storage import X
 
@@ -65,6 +66,12 @@ def decayed_on_device(sim) -> bool:
     """What a rebuild now would decide (a fresh Reorderer: the oracle's own is switched off)."""
     return reorder.Reorderer().decayed(sim.state.pv, sim.state.slots, sim.model.ball_count,
                                        sim.search.layout(sim.state.pv))
+
+
+def assert_alike(oracle, moved, names, where=""):
+    """Each named State view of ``moved`` equals ``oracle``'s, ball by id, within RTOL of the oracle's scale."""
+    for name in names:
+        assert_close(getattr(oracle.state, name).to_numpy(), getattr(moved.state, name).to_numpy(), name + where)
 
 
 def contact_pairs(sim) -> dict:
@@ -140,15 +147,12 @@ def test_moved_balls_keep_their_ids_and_their_physics(shuffled_runs):
     assert np.median(fallen) > 1.0e-4
     # Round-off from sums taken in another order, grown over 800 steps of a collapsing bed: measured
     # 2e-14 (positions) to 4e-12 (net forces) of each quantity's largest value; the bound is 1e-9.
-    for name in ("position", "velocity", "spin", "radius", "mass", "net_force", "facet_force", "facet_shear"):
-        a, b = getattr(moved.state, name).to_numpy(), getattr(oracle.state, name).to_numpy()
-        scale = np.abs(b).max()
-        assert np.abs(a - b).max() <= 1.0e-9 * scale, name
+    assert_alike(oracle, moved, ("position", "velocity", "spin", "radius", "mass", "net_force", "facet_force",
+                                 "facet_shear"))
     pairs_moved, pairs_oracle = contact_pairs(moved), contact_pairs(oracle)
     assert len(pairs_oracle) > 200  # the bed has begun to pile up
     assert pairs_moved.keys() == pairs_oracle.keys()
-    forces = np.array([pairs_moved[k] for k in pairs_oracle]), np.array(list(pairs_oracle.values()))
-    assert np.abs(forces[0] - forces[1]).max() <= 1.0e-9 * np.abs(forces[1]).max()
+    assert_close(np.array(list(pairs_oracle.values())), np.array([pairs_moved[k] for k in pairs_oracle]), "forces")
 
 
 def test_moved_balls_are_bitwise_repeatable(shuffled_runs):
@@ -207,9 +211,7 @@ def test_a_contact_formed_broken_and_formed_again_across_moves_keeps_its_history
             shear.append(np.linalg.norm(oracle.state.slots.shear.to_numpy()[0]))
         if step % 50 == 0 or step - 1 in MOVES:
             # Round-off only (the pair is evaluated from the other ball's side): 1e-9 of each scale.
-            for name in ("position", "velocity", "spin", "net_force"):
-                a, b = getattr(moved.state, name).to_numpy(), getattr(oracle.state, name).to_numpy()
-                assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), (name, step)
+            assert_alike(oracle, moved, ("position", "velocity", "spin", "net_force"), f" at step {step}")
     edges = np.flatnonzero(np.diff(np.array(in_contact, int))) + 2  # the first step of each change
     assert edges.tolist() == [1409, 1613, 5849, 6054]
     assert min(shear) > 0.0  # the shear spring was loaded throughout both contacts
@@ -231,9 +233,7 @@ def test_the_list_grows_after_a_move_and_keeps_its_history():
         sims.append(sim)
     moved, oracle = sims
     assert moved.reorderer.reorders == 1
-    for name in ("position", "velocity", "spin", "net_force"):
-        a, b = getattr(moved.state, name).to_numpy(), getattr(oracle.state, name).to_numpy()
-        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), name
+    assert_alike(oracle, moved, ("position", "velocity", "spin", "net_force"))
     assert contact_pairs(moved).keys() == contact_pairs(oracle).keys()
 
 
@@ -271,8 +271,7 @@ def test_a_specimen_moved_mid_shear_continues_alike(rings):
     smooth = ("ring_contact", "ring_shear", "ring_roll", "ring_active") if rings == "smooth" else ()
     for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
                  "cap_state", "facet_shear", "facet_active", *smooth):
-        a, b = moved[name], oracle[name]
-        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max(), name
+        assert_close(oracle[name], moved[name], name)
     assert moved["pairs"].keys() == oracle["pairs"].keys()
     # What a record writes (observe.read_snapshot): every contact by ball id, the ball-ball ones with
     # their force on the higher id and their point, the wall ones (pebbles, caps) with theirs.
@@ -286,8 +285,7 @@ def test_a_specimen_moved_mid_shear_continues_alike(rings):
                       zip(snap.wall_ball, snap.wall_kind, snap.wall_index, snap.wall_force, snap.wall_point)})
     for got, want, least in ((balls[0], balls[1], 20), (walls[0], walls[1], 10)):
         assert got.keys() == want.keys() and len(want) > least
-        a, b = np.array([got[k] for k in want]), np.array(list(want.values()))
-        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max()
+        assert_close(np.array(list(want.values())), np.array([got[k] for k in want]), "snapshot contacts")
     assert np.array_equal(snaps[0].radius, snaps[1].radius)
 
 
@@ -323,7 +321,7 @@ def test_a_run_of_moved_balls_writes_them_by_id_and_continues_from_its_stage_end
         a, b = moved["trajectory"]["position"][()], left["trajectory"]["position"][()]
         assert a.shape == (7, BALLS, 3)  # the initial state, then every 100 of 600 steps
         assert np.linalg.norm(a[-1] - a[0], axis=1).max() > 1.0e-4  # the bed fell
-        assert np.abs(a - b).max() <= 1.0e-9 * np.abs(b).max()  # by id: round-off only (see above)
+        assert_close(b, a, "trajectory position")  # by id: round-off only (see above)
         for name in ("position", "velocity", "angular_velocity"):
             tail = moved["trajectory"][name][()][-3:]
             assert again["trajectory"][name][()][-3:].tobytes() == tail.tobytes(), name

@@ -60,9 +60,9 @@ EXPANSION_STEPS = 300  # ... each followed by this many steps
 def build_bed(n: int, seed: int, settle: int, shuffle: bool = False, reorder: bool = True):
     """The bench's bed: n balls on a lattice in a box of six facets, expanded to porosity ~0.40 and
     settled under gravity for ``settle`` steps; with ``shuffle`` the balls are given in a random
-    order (a packing listed in any order: tdem.reorder moves them into cell order at the first
-    rebuild, unless ``reorder`` is False: neighbors.reorder). Returns (simulation, box side [m], compile seconds, preparation seconds). Taichi must
-    be initialised."""
+    order (a packing listed in any order: tdem.reorder moves them into cell order at a rebuild once
+    the bed is dense enough to judge, unless ``reorder`` is False: neighbors.reorder). Returns
+    (simulation, box side [m], compile seconds, preparation seconds). Taichi must be initialised."""
     from tdem import config, generate
     from tdem.model import build_model
     from tdem.simulation import make_simulation
