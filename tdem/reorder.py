@@ -18,11 +18,6 @@ has 11-13 % from generation to 40 % shear) the order has decayed, and the
 balls are moved into the neighbour grid's cell order (z-major) before the
 list is rebuilt, a cell's balls in their current order (a stable sort), so
 the order is a pure function of the state and runs stay bitwise repeatable.
-A bed of at least LARGE_BED_BALLS is moved into cell order at its first such
-rebuild whatever its order: its arrays (1.6 kB a ball) outgrow a last-level
-cache, and there the grid's cell order steps 11-22 % faster than the lattice
-order generation gives (README, Performance; beds of 14,000 step alike in
-either).
 Every array indexed by ball moves with the balls (the State's
 particle arrays, each boundary's ``ball_arrays``), and the contact list is
 rewritten with the new indices, each pair's history kept (negated where the
@@ -45,7 +40,6 @@ REORDER_MIN_BALLS = 1024  # smaller beds fit in the caches whatever their order
 MIN_PAIRS_PER_BALL = 0.5  # sparser beds (listed pairs per ball in the list being replaced) are left as they are
 JUMP_CELLS = 2.0  # the next ball farther than this many neighbour cells away is a jump ...
 JUMP_FRACTION = 0.5  # ... and the order has decayed with more jumps than this fraction of the balls
-LARGE_BED_BALLS = 20_000  # beds this large are kept in cell order from their first judged rebuild on
 
 
 @ti.kernel
@@ -65,21 +59,17 @@ class Reorderer:
         self._count = scalars(ti.i32, 1)
         self.reorders = 0  # how many times this simulation moved its balls
 
-    def decayed(self, state, layout) -> bool:
-        """True when the balls should be moved into cell order before this rebuild (``state.slots``:
-        the list it replaces)."""
-        b = state.order.ball_count
-        if b < REORDER_MIN_BALLS or state.slots.used() < MIN_PAIRS_PER_BALL * b:
+    def decayed(self, pv, slots, ball_count: int, layout) -> bool:
+        """True when the balls should be moved into cell order before this rebuild (``slots``: the
+        list it replaces)."""
+        if ball_count < REORDER_MIN_BALLS or slots.used() < MIN_PAIRS_PER_BALL * ball_count:
             return False
-        if b >= LARGE_BED_BALLS and state.order.ids is None:  # never judged: into cell order now
-            return True
-        count_jumps(state.pv, b, JUMP_CELLS * layout[1], self._count)
-        return read(self._count, 0) > JUMP_FRACTION * (b - 1)
+        count_jumps(pv, ball_count, JUMP_CELLS * layout[1], self._count)
+        return read(self._count, 0) > JUMP_FRACTION * (ball_count - 1)
 
     def apply(self, state, layout, permutation: np.ndarray | None = None) -> bool:
         """Move the balls into cell order (or into ``permutation``: device index d then holds the ball
-        now at permutation[d]); False when they already are (the order is then recorded as kept:
-        ``state.order.ids`` is no longer None)."""
+        now at permutation[d]); False when they already are."""
         b = state.order.ball_count
         if permutation is None:
             permutation = cell_order(state.pv.to_numpy()[X, :b], *layout)
@@ -87,8 +77,6 @@ class Reorderer:
         if permutation.shape != (b,) or not np.array_equal(np.sort(permutation), np.arange(b)):
             raise ValueError(f"a ball permutation must hold each of 0 .. {b - 1} once")
         if np.array_equal(permutation, np.arange(b)):
-            if state.order.ids is None:
-                state.order.ids = np.arange(b)
             return False
         for array, axis in state.ball_arrays():
             permute_axis(array, axis, permutation, b)

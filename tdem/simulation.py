@@ -144,7 +144,7 @@ class Simulation:
         cell order if their order has decayed (tdem.reorder; not with neighbors.reorder = false)."""
         s, m = self.state, self.model
         layout = self.search.layout(s.pv)  # moving the balls leaves it as it is
-        if m.reorder and self.reorderer.decayed(s, layout):
+        if m.reorder and self.reorderer.decayed(s.pv, s.slots, m.ball_count, layout):
             self.reorderer.apply(s, layout)
         s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse, layout)
         integrate.copy_positions(s.pv, m.particle_count)

@@ -64,7 +64,8 @@ def jump_fraction(sim) -> float:
 
 def decayed_on_device(sim) -> bool:
     """What a rebuild now would decide (a fresh Reorderer: the oracle's own is switched off)."""
-    return reorder.Reorderer().decayed(sim.state, sim.search.layout(sim.state.pv))
+    return reorder.Reorderer().decayed(sim.state.pv, sim.state.slots, sim.model.ball_count,
+                                       sim.search.layout(sim.state.pv))
 
 
 def assert_alike(oracle, moved, names, where=""):
@@ -115,55 +116,12 @@ def test_a_bed_in_lattice_order_is_left_in_place():
     assert jump_fraction(sim) < reorder.JUMP_FRACTION / 2
 
 
-def test_a_large_bed_is_moved_into_cell_order_at_its_first_judged_rebuild(monkeypatch):
-    """A bed of reorder.LARGE_BED_BALLS or more (the threshold lowered here to this bed's size) is
-    moved into the grid's cell order whatever its order, at its second rebuild (the first has no list
-    to judge by), and not again; its physics is that of the bed left in place; a restored copy is
-    not moved again."""
-    monkeypatch.setattr(reorder, "LARGE_BED_BALLS", BALLS)
-    sims = []
-    for oracle in (False, True):
-        _, sim = scenes.build(bed_toml(shuffled=False))
-        if oracle:
-            left_in_place(sim)
-        sims.append(sim)
-    moved, oracle = sims
-    cells, ids = [], []
-    real_apply = moved.reorderer.apply
-
-    def spy(state, layout, permutation=None):
-        """The move, and each ball's cell after it (z-major: x fastest), computed here."""
-        done = real_apply(state, layout, permutation)
-        origin, size, dims = layout
-        cell = np.clip(np.floor((state.pv.to_numpy()[X, :BALLS] - origin) / size).astype(int), 0, dims - 1)
-        cells.append((cell[:, 2] * dims[1] + cell[:, 1]) * dims[0] + cell[:, 0])
-        ids.append(state.order.ids.copy())
-        return done
-
-    moved.reorderer.apply = spy
-    for sim in sims:
-        sim.step(400)
-    assert moved.search.rebuild_count > 3 and moved.reorderer.reorders == 1 and len(cells) == 1
-    step = np.diff(cells[0])
-    assert np.all(step >= 0) and np.count_nonzero(step) > 100  # in cell order, and lattice order was not
-    assert np.all(np.diff(ids[0])[step == 0] > 0)  # a cell's balls in the order they had (id order)
-    assert np.array_equal(moved.state.order.ids, ids[0])
-    assert oracle.reorderer.reorders == 0 and oracle.state.order.ids is None
-    assert_alike(oracle, moved, ("position", "velocity", "spin", "net_force", "facet_force"))
-    _, copy = scenes.build(bed_toml(shuffled=False))
-    copy.import_arrays(moved.export_arrays())
-    copy.step(200)
-    assert copy.search.rebuild_count > 1 and copy.reorderer.reorders == 0
-    assert np.array_equal(copy.state.order.ids, moved.state.order.ids)
-
-
 def test_a_move_into_what_is_not_a_permutation_is_refused():
     _, sim = scenes.build(pair_toml())
     for bad in ([0, 0], [0], [1, 2]):
         with pytest.raises(ValueError, match="permutation"):
             sim.reorder(np.array(bad))
-    assert not sim.reorder(np.array([0, 1]))  # already so: nothing moves, the order is recorded as kept
-    assert sim.state.order.ids.tolist() == [0, 1]
+    assert not sim.reorder(np.array([0, 1])) and sim.state.order.ids is None  # already so: nothing moves
 
 
 def test_a_sparse_cloud_is_left_in_place():
