@@ -69,7 +69,7 @@ class Reorderer:
 
     def apply(self, state, layout, permutation: np.ndarray | None = None) -> bool:
         """Move the balls into cell order (or into ``permutation``: device index d then holds the ball
-        now at permutation[d]); False when they already are."""
+        now at permutation[d]; ``layout`` may then be None); False when they already are."""
         b = state.order.ball_count
         if permutation is None:
             permutation = cell_order(state.pv.to_numpy()[X, :b], *layout)

@@ -158,7 +158,8 @@ class Simulation:
         """Move the balls into cell order now (or into ``permutation``, device index d then holding the
         ball now at permutation[d]) and rebuild the list; False when they already were. Results are
         the same physics, not the same bits: the sums run in another order."""
-        moved = self.reorderer.apply(self.state, self.search.layout(self.state.pv), permutation)
+        layout = self.search.layout(self.state.pv) if permutation is None else None  # only cell order needs it
+        moved = self.reorderer.apply(self.state, layout, permutation)
         if moved:
             self.rebuild()
         return moved
