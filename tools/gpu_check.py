@@ -76,8 +76,9 @@ def paper_rows(out: Path, why: str, strain: float) -> list[str]:
     except (OSError, KeyError):
         stages = []
     for name, seconds, steps in stages:
-        rows.append(f"| paper case, {name} | {seconds:.1f} s | {int(steps):,} steps ({steps / seconds:.0f} steps/s) | |")
-    if stages:
+        rate = steps / max(seconds, 1e-9)
+        rows.append(f"| paper case, {name} | {seconds:.1f} s | {int(steps):,} steps ({rate:.0f} steps/s) | |")
+    if stages and not why:
         total = sum(seconds for _, seconds, _ in stages)
         rows.append(f"| paper case, all stages to {strain:.1%} shear | {total:.1f} s | | |")
     if why or not stages:
@@ -114,8 +115,8 @@ def main() -> None:
             rows.append("| paper case | not started: the budget was spent | | |")
         else:
             _, why = run([sys.executable, "-m", "tdem.cli", "run", PAPER, "--out", args.out, "--overwrite",
-                               "--set", f"simulation.arch={args.arch}",
-                               "--set", f"stages.{shear_stage(PAPER)}.target_strain={args.paper_strain}"], left)
+                          "--set", f"simulation.arch={args.arch}",
+                          "--set", f"stages.{shear_stage(PAPER)}.target_strain={args.paper_strain}"], left)
             rows += paper_rows(ROOT / args.out, why, args.paper_strain)
     print(f"\narch {args.arch}, budget {args.budget:.0f} s, {time.monotonic() - deadline + args.budget:.0f} s used")
     print("| what | rate or wall time | per step or steps | solver arrays |")
