@@ -48,6 +48,21 @@ def run_cli(config_path, out, arch):
     return h5py.File(out / "results.h5", "r")
 
 
+def worker_results(tmp_path, source: str, *args: str) -> dict:
+    """Run the worker script ``source`` once per arch (``python worker.py ARCH OUT.npz *args``) and
+    return {arch: what it saved in OUT.npz}."""
+    worker = tmp_path / "worker.py"
+    worker.write_text(source)
+    results = {}
+    for arch in ("cpu", "vulkan"):
+        out = tmp_path / f"{arch}.npz"
+        proc = subprocess.run([sys.executable, str(worker), arch, str(out), *args], capture_output=True, text=True,
+                              timeout=1200)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        results[arch] = dict(np.load(out))
+    return results
+
+
 def assert_close(a, b, name):
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     assert a.shape == b.shape, name
@@ -85,21 +100,21 @@ def test_two_ball_impact_restitution_on_vulkan(vulkan, tmp_path):
 TINY = scenes.tiny_specimen_toml(scenes.shear_stage(strain_rate=20.0, target_strain=0.004, stress=20.0e3,
                                                    record_every=100))
 
-# Continue a specimen from exported arrays on one arch and export again.
+# Continue a specimen from exported arrays on one arch and export again (argv: arch, out, config, start, steps).
 WORKER = textwrap.dedent("""
     import sys
     import numpy as np
     from tdem import runtime
     runtime.init(sys.argv[1])
     from tdem import config, specimen
-    cfg = config.load(sys.argv[2])
+    cfg = config.load(sys.argv[3])
     sim, spec = specimen.build_specimen(cfg)
-    sim.import_arrays(dict(np.load(sys.argv[3])))
+    sim.import_arrays(dict(np.load(sys.argv[4])))
     sim.step(int(sys.argv[5]))
     out = sim.export_arrays()
     out["facet_loads"] = sim.facet_loads()
     out["cap_state"] = np.array(sim.cap_state(specimen.CAP_TOP, specimen.CAP_BOTTOM))
-    np.savez(sys.argv[4], **out)
+    np.savez(sys.argv[2], **out)
 """)
 
 
@@ -118,15 +133,7 @@ def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
     assert sim.control.rings_free and np.any(sim.control.facet_velocity[specimen.CAP_BOTTOM])
     start = tmp_path / "start.npz"
     np.savez(start, **sim.export_arrays())
-    worker = tmp_path / "worker.py"
-    worker.write_text(WORKER)
-    results = {}
-    for arch in ("cpu", "vulkan"):
-        out = tmp_path / f"{arch}.npz"
-        proc = subprocess.run([sys.executable, str(worker), arch, str(path), str(start), str(out), "300"],
-                              capture_output=True, text=True, timeout=1200)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        results[arch] = dict(np.load(out))
+    results = worker_results(tmp_path, WORKER, str(path), str(start), "300")
     cpu, gpu = results["cpu"], results["vulkan"]
     assert not np.array_equal(cpu["ring_position"], np.load(start)["ring_position"])  # the rings moved
     for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
@@ -135,34 +142,27 @@ def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
     assert np.array_equal(cpu["slots_active"] * scenes.listed_slots(cpu), gpu["slots_active"] * scenes.listed_slots(gpu))
 
 
+# The shuffled bed of tests/test_reorder.py, 60 steps (argv: arch, out, the tests' folder).
 MOVE_WORKER = textwrap.dedent("""
     import sys
     import numpy as np
-    sys.path.insert(0, sys.argv[2])
+    sys.path.insert(0, sys.argv[3])
     from tdem import runtime
     runtime.init(sys.argv[1])
     import scenes
     from test_reorder import bed_toml
     _, sim = scenes.build(bed_toml(shuffled=True))
     sim.step(60)
-    np.savez(sys.argv[3], position=sim.state.position.to_numpy(), spin=sim.state.spin.to_numpy(),
+    np.savez(sys.argv[2], position=sim.state.position.to_numpy(), spin=sim.state.spin.to_numpy(),
              reorders=sim.reorderer.reorders, ids=np.arange(0) if sim.state.order.ids is None else sim.state.order.ids)
 """)
 
 
 def test_a_shuffled_bed_is_moved_alike_on_vulkan(vulkan, tmp_path):
     """tdem.reorder's count of jumps (an integer atomic) runs on the GPU path: the shuffled bed of
-    tests/test_reorder.py is moved at its first rebuild on both arches, into the same order, and
-    its 60 steps agree."""
-    worker = tmp_path / "move.py"
-    worker.write_text(MOVE_WORKER)
-    results = {}
-    for arch in ("cpu", "vulkan"):
-        out = tmp_path / f"{arch}.npz"
-        proc = subprocess.run([sys.executable, str(worker), arch, str(scenes.__file__).rsplit("/", 1)[0], str(out)],
-                              capture_output=True, text=True, timeout=1200)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        results[arch] = dict(np.load(out))
+    tests/test_reorder.py is moved at its second rebuild (the first has no list to judge by) on both
+    arches, into the same order, and its 60 steps agree."""
+    results = worker_results(tmp_path, MOVE_WORKER, str(scenes.__file__).rsplit("/", 1)[0])
     cpu, gpu = results["cpu"], results["vulkan"]
     assert int(cpu["reorders"]) == int(gpu["reorders"]) == 1
     assert np.array_equal(cpu["ids"], gpu["ids"])
