@@ -209,13 +209,20 @@ def exclusive_scan(values: ti.template(), n: ti.i32, block_offset: ti.template()
 @ti.kernel
 def bounding_box(pv: V2, particle_count: ti.i32, box: F1):
     """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres (pv[X, :])."""
-    for c in ti.static(range(3)):
-        box[c] = 1e300
-        box[3 + c] = -1e300
+    # Kernel-scope extremes: Taichi keeps a copy per worker and combines them after the loop
+    # (atomics on box itself contend for one cache line across the threads: 3.3 ms at 50,000 balls).
+    xmin, ymin, zmin = 1e300, 1e300, 1e300
+    xmax, ymax, zmax = -1e300, -1e300, -1e300
     for i in range(particle_count):
-        for c in ti.static(range(3)):
-            ti.atomic_min(box[c], pv[X, i][c])
-            ti.atomic_max(box[3 + c], pv[X, i][c])
+        x = pv[X, i]
+        ti.atomic_min(xmin, x[0])
+        ti.atomic_min(ymin, x[1])
+        ti.atomic_min(zmin, x[2])
+        ti.atomic_max(xmax, x[0])
+        ti.atomic_max(ymax, x[1])
+        ti.atomic_max(zmax, x[2])
+    box[0], box[1], box[2] = xmin, ymin, zmin
+    box[3], box[4], box[5] = xmax, ymax, zmax
 
 
 @ti.func
@@ -227,16 +234,6 @@ def cell_coords(x: vec3, origin: vec3, cell_size: ti.f64, dims: ivec3) -> ivec3:
 @ti.func
 def cell_index(cell: ivec3, dims: ivec3) -> ti.i32:
     return (cell[2] * dims[1] + cell[1]) * dims[0] + cell[0]
-
-
-@ti.func
-def neighbour_cell(home: ivec3, offset: ivec3, dims: ivec3) -> ti.i32:
-    """Flat index of the cell at ``offset`` from ``home``; -1 outside the grid."""
-    cell = home + offset
-    flat = -1
-    if (cell >= 0).all() and (cell < dims).all():
-        flat = cell_index(cell, dims)
-    return flat
 
 
 @ti.kernel
@@ -265,6 +262,19 @@ def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: ve
             cell_particles[m + 1] = value
 
 
+@ti.func
+def cell_row_span(home: ivec3, dy: ti.i32, dz: ti.i32, dims: ivec3, cell_start: ti.template()):
+    """(first, end) in cell_particles of the cells home + (-1..1, dy, dz) inside the grid: three
+    cells along x have consecutive indices (cell_index), so their particles are one run, in the
+    order a cell-by-cell visit takes them. first == end when the row is outside the grid."""
+    first, end = 0, 0
+    y, z = home[1] + dy, home[2] + dz
+    if y >= 0 and y < dims[1] and z >= 0 and z < dims[2]:
+        first = cell_start[cell_index(ivec3(ti.max(home[0] - 1, 0), y, z), dims)]
+        end = cell_start[cell_index(ivec3(ti.min(home[0] + 1, dims[0] - 1), y, z), dims) + 1]
+    return first, end
+
+
 @ti.kernel
 def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
                cell_start: I1, cell_particles: I1, start: I1, block_offset: I1):
@@ -275,14 +285,13 @@ def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, c
         ri = ps[RADIUS, i]
         home = cell_coords(xi, origin, cell_size, dims)
         n = 0
-        for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
-            flat = neighbour_cell(home, ivec3(dx, dy, dz), dims)
-            if flat >= 0:
-                for s in range(cell_start[flat], cell_start[flat + 1]):
-                    q = cell_particles[s]
-                    cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + COUNT_MARGIN)
-                    if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
-                        n += 1
+        for dz, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+            first, end = cell_row_span(home, dy, dz, dims, cell_start)
+            for s in range(first, end):
+                q = cell_particles[s]
+                cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + COUNT_MARGIN)
+                if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+                    n += 1
         start[i] = n
     exclusive_scan(start, ball_count, block_offset)
 
@@ -308,28 +317,27 @@ def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, ce
         base = start[i]
         room = start[i + 1] - base
         n = 0
-        for dz, dy, dx in ti.static(ti.ndrange((-1, 2), (-1, 2), (-1, 2))):
-            flat = neighbour_cell(home, ivec3(dx, dy, dz), dims)
-            if flat >= 0:
-                for s in range(cell_start[flat], cell_start[flat + 1]):
-                    q = cell_particles[s]
-                    cutoff = ri + ps[RADIUS, q] + skin
-                    if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
-                        if n < room:
-                            slot = base + n
-                            si[slot, PARTNER] = q
-                            si[slot, OWNER] = i
-                            for v in ti.static(range(4)):
-                                sv[slot, v] = vec3(0.0)
-                            si[slot, ACTIVE] = 0
-                            for k in range(old_start[i], old_start[i] + old_count[i]):
-                                if old_si[k, PARTNER] == q:
-                                    sv[slot, SHEAR] = old_sv[k, SHEAR]
-                                    sv[slot, ROLL] = old_sv[k, ROLL]
-                                    si[slot, ACTIVE] = old_si[k, ACTIVE]
-                            n += 1
-                        else:
-                            short[0] = 1
+        for dz, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+            first, end = cell_row_span(home, dy, dz, dims, cell_start)
+            for s in range(first, end):
+                q = cell_particles[s]
+                cutoff = ri + ps[RADIUS, q] + skin
+                if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+                    if n < room:
+                        slot = base + n
+                        si[slot, PARTNER] = q
+                        si[slot, OWNER] = i
+                        for v in ti.static(range(4)):
+                            sv[slot, v] = vec3(0.0)
+                        si[slot, ACTIVE] = 0
+                        for k in range(old_start[i], old_start[i] + old_count[i]):
+                            if old_si[k, PARTNER] == q:
+                                sv[slot, SHEAR] = old_sv[k, SHEAR]
+                                sv[slot, ROLL] = old_sv[k, ROLL]
+                                si[slot, ACTIVE] = old_si[k, ACTIVE]
+                        n += 1
+                    else:
+                        short[0] = 1
         count[i] = n
         for slot in range(base + n, base + room):
             for v in ti.static(range(4)):
