@@ -6,8 +6,11 @@ start[i] .. start[i] + count[i] - 1 of flat slot arrays, one per partner q > i
 history (shear force, rolling moment, active flag) in the same slot. Rows take
 only the room they need, so memory follows the mean row length rather than the
 longest row. A rebuild first copies the listed slots into a HistoryStash (no
-loads), counts each row, places the rows with a prefix sum, then writes them
-and carries each pair's history across by pair key, so history survives
+loads), counts each row (searching the 3 x 3 x 3 cells around each ball as
+nine runs of three cells consecutive in memory, and keeping the first
+FOUND_PER_BALL candidates), places the rows with a prefix sum, then writes them
+(from the kept candidates, or from a second search for a longer row) and
+carries each pair's history across by pair key, so history survives
 rebuilds. The reverse list (for each particle, the slots where it is the
 partner) lets forces be gathered per particle without float atomics, so runs
 are bitwise repeatable.
@@ -43,6 +46,9 @@ INITIAL_REVERSE_CAPACITY = 12  # slots naming one particle, before the first ove
 # however the compiler contracts the two passes' arithmetic (fast math may use FMA in one
 # and not the other).
 COUNT_MARGIN = 1.0e-9
+# The counting pass keeps each ball's first candidates (those within the counting cutoff) so
+# that the writing pass need not search the cells again; a ball with more searches again.
+FOUND_PER_BALL = 8
 
 # Last index of ContactSlots.sv (vec3) and ContactSlots.si (i32).
 SHEAR, ROLL, FORCE, TORQUE = range(4)
@@ -277,9 +283,10 @@ def cell_row_span(home: ivec3, dy: ti.i32, dz: ti.i32, dims: ivec3, cell_start: 
 
 @ti.kernel
 def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
-               cell_start: I1, cell_particles: I1, start: I1, block_offset: I1):
+               cell_start: I1, cell_particles: I1, start: I1, block_offset: I1, found: I2):
     """start <- each row's room: the partners q > i within (1 + COUNT_MARGIN) (r_i + r_q + skin),
-    placed by an exclusive prefix sum (start[ball_count] = slots needed)."""
+    placed by an exclusive prefix sum (start[ball_count] = slots needed); found[i, :room] <- those
+    partners in the order found, for a room of at most FOUND_PER_BALL."""
     for i in range(ball_count):
         xi = pv[X, i]
         ri = ps[RADIUS, i]
@@ -291,16 +298,46 @@ def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, c
                 q = cell_particles[s]
                 cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + COUNT_MARGIN)
                 if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+                    if n < FOUND_PER_BALL:
+                        found[i, n] = q
                     n += 1
         start[i] = n
     exclusive_scan(start, ball_count, block_offset)
 
 
+@ti.func
+def place_partner(pv: ti.template(), ps: ti.template(), skin: ti.f64, i: ti.i32, xi: vec3, ri: ti.f64, q: ti.i32,
+                  base: ti.i32, room: ti.i32, n: ti.i32, old_start: ti.template(), old_count: ti.template(),
+                  old_sv: ti.template(), old_si: ti.template(), sv: ti.template(), si: ti.template(),
+                  short: ti.template()) -> ti.i32:
+    """fill_rows for one candidate q of ball i: when within r_i + r_q + skin, write it to slot base + n
+    with the history the old row held for it; return the row's new length."""
+    cutoff = ri + ps[RADIUS, q] + skin
+    if (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+        if n < room:
+            slot = base + n
+            si[slot, PARTNER] = q
+            si[slot, OWNER] = i
+            for v in ti.static(range(4)):
+                sv[slot, v] = vec3(0.0)
+            si[slot, ACTIVE] = 0
+            for k in range(old_start[i], old_start[i] + old_count[i]):
+                if old_si[k, PARTNER] == q:
+                    sv[slot, SHEAR] = old_sv[k, SHEAR]
+                    sv[slot, ROLL] = old_sv[k, ROLL]
+                    si[slot, ACTIVE] = old_si[k, ACTIVE]
+            n += 1
+        else:
+            short[0] = 1
+    return n
+
+
 @ti.kernel
 def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
-              cell_start: I1, cell_particles: I1, old_start: I1, old_count: I1, old_sv: V2, old_si: I2,
+              cell_start: I1, cell_particles: I1, found: I2, old_start: I1, old_count: I1, old_sv: V2, old_si: I2,
               start: I1, count: I1, sv: V2, si: I2, short: I1):
-    """Write each ball's row (rows placed by count_rows): partners q > i within r_i + r_q + skin.
+    """Write each ball's row (rows placed by count_rows): partners q > i within r_i + r_q + skin,
+    from count_rows' candidates where it kept them all (found), from the cells otherwise.
 
     History is copied from the old row (a HistoryStash: old_sv holds [SHEAR, ROLL]) when the
     pair was already listed; the slot load starts at zero (the contact kernel fills active
@@ -313,31 +350,22 @@ def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, ce
     for i in range(ball_count):
         xi = pv[X, i]
         ri = ps[RADIUS, i]
-        home = cell_coords(xi, origin, cell_size, dims)
         base = start[i]
         room = start[i + 1] - base
         n = 0
-        for dz, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
-            first, end = cell_row_span(home, dy, dz, dims, cell_start)
-            for s in range(first, end):
-                q = cell_particles[s]
-                cutoff = ri + ps[RADIUS, q] + skin
-                if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
-                    if n < room:
-                        slot = base + n
-                        si[slot, PARTNER] = q
-                        si[slot, OWNER] = i
-                        for v in ti.static(range(4)):
-                            sv[slot, v] = vec3(0.0)
-                        si[slot, ACTIVE] = 0
-                        for k in range(old_start[i], old_start[i] + old_count[i]):
-                            if old_si[k, PARTNER] == q:
-                                sv[slot, SHEAR] = old_sv[k, SHEAR]
-                                sv[slot, ROLL] = old_sv[k, ROLL]
-                                si[slot, ACTIVE] = old_si[k, ACTIVE]
-                        n += 1
-                    else:
-                        short[0] = 1
+        if room <= FOUND_PER_BALL:
+            for c in range(room):
+                n = place_partner(pv, ps, skin, i, xi, ri, found[i, c], base, room, n, old_start, old_count,
+                                  old_sv, old_si, sv, si, short)
+        else:
+            home = cell_coords(xi, origin, cell_size, dims)
+            for dz, dy in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+                first, end = cell_row_span(home, dy, dz, dims, cell_start)
+                for s in range(first, end):
+                    q = cell_particles[s]
+                    if q > i:
+                        n = place_partner(pv, ps, skin, i, xi, ri, q, base, room, n, old_start, old_count,
+                                          old_sv, old_si, sv, si, short)
         count[i] = n
         for slot in range(base + n, base + room):
             for v in ti.static(range(4)):
@@ -390,6 +418,7 @@ class NeighborSearch:
         self.grid: CellGrid | None = None
         self.stash: HistoryStash | None = None  # the list a rebuild replaces, its history only
         self._row_blocks = None  # block totals of the rows' prefix sum
+        self.found = None  # count_rows' candidates for fill_rows, (balls, FOUND_PER_BALL)
         self.rebuild_count = 0
 
     def layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
@@ -427,15 +456,17 @@ class NeighborSearch:
                       stash.hi)
         if self._row_blocks is None or self._row_blocks.shape[0] < _blocks(ball_count) + 1:
             self._row_blocks = scalars(ti.i32, _blocks(ball_count) + 1)
+        if self.found is None or self.found.shape[0] < ball_count:
+            self.found = scalars(ti.i32, ball_count, FOUND_PER_BALL)
         grid_args = (pv, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles)
-        count_rows(*grid_args, slots.start, self._row_blocks)
+        count_rows(*grid_args, slots.start, self._row_blocks, self.found)
         needed = slots.used()
         if needed > slots.capacity:  # the stash still holds the old list
             grown = ContactSlots(ball_count, _grown(needed))
-            count_rows(*grid_args, grown.start, self._row_blocks)
+            count_rows(*grid_args, grown.start, self._row_blocks, self.found)
             slots = grown
-        fill_rows(*grid_args, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count, slots.sv,
-                  slots.si, self._needed)
+        fill_rows(*grid_args, self.found, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count,
+                  slots.sv, slots.si, self._needed)
         if read(self._needed, 0):
             raise RuntimeError("neighbour rows: the writing pass found more partners than the counting pass")
         self.rebuild_count += 1

@@ -314,6 +314,8 @@ class Simulation:
             arrays += [grid.cell_of, grid.cell_start, grid.cell_fill, grid.block_offset, grid.cell_particles]
         if self.search.stash is not None:
             arrays += self.search.stash.arrays()
+        if self.search.found is not None:
+            arrays.append(self.search.found)
         total = 0
         for a in arrays:
             components = 3 if isinstance(a, ti.lang.matrix.VectorNdarray) else 1

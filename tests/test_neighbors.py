@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import scenes
+from tdem import neighbors
 
 
 def cloud_toml(position, radius, velocity=None, *, neighbors=None, dt=1.0e-6, ball_ball=None):
@@ -122,8 +123,9 @@ def test_slot_overflow_grows_capacity():
 
 @pytest.mark.parametrize("big_first", [True, False])
 def test_crowded_big_ball_loses_no_contact(big_first):
-    """60 small balls pressed into one big ball on one side (big ball first: its row overflows;
-    big ball last: its reverse list overflows). After one step from rest the big ball's velocity
+    """60 small balls pressed into one big ball on one side (big ball first: its row overflows, and
+    holds more partners than the counting pass keeps as candidates; big ball last: its reverse list
+    overflows). After one step from rest the big ball's velocity
     must equal dt/M times the sum of all 60 spring forces (kn delta n), each computed by hand."""
     rng = np.random.default_rng(5)
     R, r = 5.0e-3, 0.5e-3
@@ -148,7 +150,9 @@ def test_crowded_big_ball_loses_no_contact(big_first):
     assert sim.model.initial_slots < 60
     sim.step(1)
     check_half_list(sim, position, radius)
-    if not big_first:
+    if big_first:  # its row is written from a search of the cells, not from the counting pass's candidates
+        assert sim.state.slots.rows()[big] > neighbors.FOUND_PER_BALL
+    else:
         assert sim.state.reverse.capacity >= 60
     kn = scenes.kn_ball_ball(emod, R, r)
     force_on_big = -(kn * overlap[:, None] * directions).sum(0)  # springs only: at rest, no dashpot
