@@ -47,6 +47,19 @@ class Launcher:
     def __call__(self, *args) -> None:
         self.graph.run(dict(zip(self.names, args)))
 
+    def run(self, arguments: dict) -> None:
+        """Run with the kernel's arguments by name (``check_arguments`` them once first)."""
+        self.graph.run(arguments)
+
+
+def check_arguments(kernel, arguments: dict) -> None:
+    """TypeError unless ``arguments`` names exactly ``kernel``'s parameters (a graph run does not say
+    which one is missing or unknown)."""
+    names = set(inspect.signature(kernel).parameters)
+    missing, unknown = names - set(arguments), set(arguments) - names
+    if missing or unknown:
+        raise TypeError(f"{kernel.__name__} arguments: missing {sorted(missing)}, unknown {sorted(unknown)}")
+
 
 _LAUNCHERS: dict = {}
 

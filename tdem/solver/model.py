@@ -92,6 +92,16 @@ class Model:
             storage.load(self.grip_offset, grips.offset)
             storage.load(self.grip_cap, grips.cap)
 
+    def step_arguments(self) -> dict:
+        """The model's part of the step kernel's arguments, by the kernel's parameter names."""
+        rings = self.rings
+        return {"pebble_offset": self.pebble_offset, "ring_mass": self.ring_mass, "grip_offset": self.grip_offset,
+                "grip_cap": self.grip_cap, "ball_count": self.ball_count, "facet_count": self.facet_count,
+                "ring_count": self.ring_count, "pebbles_per_ring": self.pebbles_per_ring,
+                "grip_start": self.grip_start, "grip_count": self.grip_count,
+                "ring_height": rings.height if rings else 1.0, "ring_radius": rings.inner_radius if rings else 0.0,
+                "alpha": self.local_damping, "dt": self.dt}
+
     @property
     def particle_count(self) -> int:
         return len(self.initial_radius)

@@ -20,7 +20,7 @@ import numpy as np
 import taichi as ti
 
 from tdem.solver import boundaries, contacts, integrate, neighbors, reorder, runtime
-from tdem.solver.launch import launcher, read, read_vector
+from tdem.solver.launch import check_arguments, launcher, read, read_vector
 from tdem.config import Config
 from tdem.solver.storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, MASS, RADIUS, V1, V2, V3, W, X
 from tdem.solver.storage import V as VEL
@@ -44,18 +44,20 @@ def step_kernel(law_key: str, ring_kind: int):
     serial = runtime.active_arch() in (None, "cpu")
 
     @ti.kernel
-    def step_kernel(pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2,
-                    si: I2, rev: I2, fg: V2, fv: V3, fa: I2, near: I1, facet_velocity: V1, rv: V2, bv: V2, bi: I2,
-                    block: V2,
-                    pebble_offset: V1, ring_mass: F1, ring_drive: V1, grip_shift: V1, grip_offset: V1, grip_cap: I1,
-                    params: F2,
-                    control: F1, ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
+    def step_kernel(# the State's arrays (State.step_arguments)
+                    pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2, si: I2, rev: I2,
+                    fg: V2, fv: V3, fa: I2, near: I1, rv: V2, bv: V2, bi: I2, block: V2,
+                    # the Model's (Model.step_arguments)
+                    pebble_offset: V1, ring_mass: F1, grip_offset: V1, grip_cap: I1,
+                    ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
                     grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
-                    dt: ti.f64):
+                    dt: ti.f64,
+                    # the Control's (Control.step_arguments)
+                    facet_velocity: V1, ring_drive: V1, grip_shift: V1, params: F2, control: F1):
         """One time step of the whole model: contacts, gather and integration, boundary motion.
 
-        Stepping is launched through Simulation.launch_step (or StepGraphs), which unpacks model, state
-        and control.
+        Launched by name (Simulation.step_arguments: the three bundles' arguments; a graph takes
+        only ndarrays and scalars), never by position.
         """
         for i in range(ball_count):
             xi = pv[X, i]
@@ -93,8 +95,9 @@ def step_kernel(law_key: str, ring_kind: int):
 
 class StepGraphs:
     """The step kernel as compute graphs of 1, 2, 4, ... up to MAX_CHECK_INTERVAL launches
-    (tdem.solver.launch: a direct launch spends 10-20 us of Python on each of its ~35 arguments here).
-    ``run(args, n)`` advances n steps as a sum of powers of two, one graph run each."""
+    (tdem.solver.launch: a direct launch spends 10-20 us of Python on each of its ~35 arguments).
+    ``run(arguments, n)`` advances n steps as a sum of powers of two, one graph run each, ``arguments``
+    the kernel's by name."""
 
     def __init__(self, kernel):
         self.graphs = {}
@@ -103,12 +106,12 @@ class StepGraphs:
             self.graphs[size] = launcher(kernel, size)
             size *= 2
 
-    def run(self, args: tuple, steps: int) -> None:
+    def run(self, arguments: dict, steps: int) -> None:
         size = max(self.graphs)
         while steps > 0:
             while size > steps:
                 size //= 2
-            self.graphs[size](*args)
+            self.graphs[size].run(arguments)
             steps -= size
 
 
@@ -131,9 +134,8 @@ class Simulation:
         # How far the planes have travelled along their normals since the last rebuild [m]; inf once
         # every ball checks every plane again (boundaries.Planes.near: EVERY_PLANE until the next rebuild).
         self._plane_travel = math.inf
-        rings = model.rings
-        self._ring_scalars = (model.ring_count, model.pebbles_per_ring, rings.height if rings else 1.0,
-                              rings.inner_radius if rings else 0.0)
+        self._model_arguments = model.step_arguments()  # static: built once
+        check_arguments(self._kernel(), self.step_arguments())
 
     @property
     def time(self) -> float:
@@ -212,7 +214,7 @@ class Simulation:
                 self._check_neighbors()
             steps = min(count, s.steps_to_check)
             self._planes_travel(steps)
-            self._graphs().run(self._step_args(), steps)
+            self._graphs().run(self.step_arguments(), steps)
             s.steps_to_check -= steps
             s.step += steps
             count -= steps
@@ -223,23 +225,15 @@ class Simulation:
     def _graphs(self) -> StepGraphs:
         return step_graphs(self.model.law_key, self.state.rings.kind)
 
-    def _step_args(self) -> tuple:
-        """The step kernel's arguments: model, state and control unpacked (the thin launcher's one list)."""
-        m, s, c = self.model, self.state, self.control
-        planes, rings, slots = s.planes, s.rings, s.slots
-        ring_count, per_ring, height, inner = self._ring_scalars
-        return (s.pv, s.ps, s.motion, slots.start, slots.count, slots.sv, slots.si, s.reverse.rev,
-                planes.fg, planes.fv, planes.fa, planes.near, c.facet_velocity_d, rings.rv, rings.bv, rings.bi,
-                rings.block,
-                m.pebble_offset, m.ring_mass, c.ring_drive_d, c.grip_shift_d, m.grip_offset, m.grip_cap,
-                c.params, c.values,
-                m.ball_count, m.facet_count, ring_count, per_ring, m.grip_start, m.grip_count, height, inner,
-                m.local_damping, m.dt)
+    def step_arguments(self) -> dict:
+        """The step kernel's arguments by name: the model's, the state's (its contact list is replaced at
+        rebuilds) and the control's."""
+        return {**self._model_arguments, **self.state.step_arguments(), **self.control.step_arguments()}
 
     def launch_step(self) -> None:
         """One direct launch of the step kernel with the current lists (no neighbour check)."""
         self._planes_travel(1)
-        self._kernel()(*self._step_args())
+        self._kernel()(**self.step_arguments())
 
     def scale_ball_radii(self, factor: float) -> None:
         """Grow (or shrink) every ball by ``factor`` and zero velocities (radius expansion)."""

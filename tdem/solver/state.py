@@ -82,6 +82,15 @@ class State:
         self.steps_to_check = 0
         self.needs_rebuild = True
 
+    def step_arguments(self) -> dict:
+        """The state's part of the step kernel's arguments, by the kernel's parameter names (the contact
+        list's arrays are replaced at rebuilds: ask again after one)."""
+        slots, planes, rings = self.slots, self.planes, self.rings
+        return {"pv": self.pv, "ps": self.ps, "motion": self.motion, "start": slots.start, "count": slots.count,
+                "sv": slots.sv, "si": slots.si, "rev": self.reverse.rev, "fg": planes.fg, "fv": planes.fv,
+                "fa": planes.fa, "near": planes.near, "rv": rings.rv, "bv": rings.bv, "bi": rings.bi,
+                "block": rings.block}
+
     def radii(self) -> np.ndarray:
         """(P,) current radii [m] (a host copy, balls by id)."""
         return self.radius.to_numpy()[: self.particle_count]
@@ -148,6 +157,11 @@ class Control:
         self.rings_free = rings_free
         self.family_params = np.zeros((3, 7)) if family_params is None else family_params
         storage.load(self.facet_velocity_d, self.facet_velocity)
+
+    def step_arguments(self) -> dict:
+        """The control's part of the step kernel's arguments, by the kernel's parameter names."""
+        return {"facet_velocity": self.facet_velocity_d, "ring_drive": self.ring_drive_d,
+                "grip_shift": self.grip_shift_d, "params": self.params, "control": self.values}
 
     def set_grip_shift(self, index: int, shift: np.ndarray) -> None:
         self.grip_shift[index] = shift
