@@ -140,15 +140,6 @@ def test_rose_of_a_snapshot_peaks_at_the_contact_orientation():
     assert rose.mean_force.max() == pytest.approx(3.0)
 
 
-def test_layer_profile_of_uniform_shear_is_a_straight_line():
-    z = np.linspace(0.0001, H0 - 0.0001, 200)
-    position = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])
-    displacement = np.column_stack([0.002 * (1 - z / H0), np.zeros_like(z), np.zeros_like(z)])
-    centre, mean, count = figures.layer_profile(position, displacement, 0.0, H0, H0 / 10)
-    assert count.sum() == 200 and len(centre) == 10
-    assert np.allclose(mean, 0.002 * (1 - centre / H0), atol=0.002 * 0.1 / 2 / 10 + 1e-12)
-
-
 # ----------------------------------------------------------------------------- the report
 
 

@@ -33,7 +33,7 @@ import numpy as np
 _BIN_EDGE_TOLERANCE_DEG = 1e-9
 
 
-def _rotation_to_shear_frame(direction_rad) -> np.ndarray:
+def rotation_to_shear_frame(direction_rad) -> np.ndarray:
     """(..., 3, 3) rotation whose rows are the shear-frame axes in lab coordinates.
 
     Row 0 is the shear direction (cos a, sin a, 0), row 1 is z x row 0, row 2
@@ -61,7 +61,7 @@ def to_shear_frame(tensor, direction_rad) -> np.ndarray:
     Returns:
         (..., 3, 3) float64, same units.
     """
-    q = _rotation_to_shear_frame(direction_rad)
+    q = rotation_to_shear_frame(direction_rad)
     return q @ np.asarray(tensor, dtype=np.float64) @ np.swapaxes(q, -1, -2)
 
 
@@ -263,7 +263,7 @@ def rose_diagram(normal, normal_force, *, bin_width_deg: float = 10.0, direction
     if plane not in ("project", "planar"):
         raise ValueError(f"plane must be 'project' or 'planar', got {plane!r}")
     bin_count = int(round(180.0 / bin_width_deg))
-    n = _unit(normal) @ _rotation_to_shear_frame(direction_rad).T
+    n = _unit(normal) @ rotation_to_shear_frame(direction_rad).T
     force = np.asarray(normal_force, dtype=np.float64).reshape(-1)
     if plane == "planar":
         keep = np.abs(n[:, 1]) < np.sin(np.radians(planar_half_angle_deg))

@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-from tdem.results import analysis, ring_forces
+from tdem.results import analysis, layers, ring_forces
 from tdem.results.summary import PAPER, PLATEAU_FRACTION, SNAPSHOT_MATCH, RunData, shear_curve
 
 DPI = 150
@@ -256,30 +256,7 @@ def _roses(run: RunData, states, out: Path) -> Path:
 
 def _in_shear_frame(points: np.ndarray, direction_rad: float) -> np.ndarray:
     """(n, 3) points with x along the shear direction, y across it (rotation about z)."""
-    c, s = np.cos(direction_rad), np.sin(direction_rad)
-    return np.column_stack([c * points[:, 0] + s * points[:, 1], -s * points[:, 0] + c * points[:, 1],
-                            points[:, 2]])
-
-
-def layer_profile(position, displacement, z_bottom: float, z_top: float, layer: float,
-                  direction_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean displacement along the shear direction per horizontal layer.
-
-    Args:
-        position, displacement: (N, 3) float [m].
-        z_bottom, z_top: cap heights [m]; layer: layer thickness [m] (the ring height).
-
-    Returns:
-        (z centre (L,) [m] from the bottom cap, mean displacement (L,) [m], ball count (L,)).
-    """
-    z = np.asarray(position)[:, 2] - z_bottom
-    height = z_top - z_bottom
-    count = max(1, int(round(height / layer)))
-    index = np.clip((z / height * count).astype(int), 0, count - 1)
-    u = _in_shear_frame(np.asarray(displacement, dtype=np.float64).reshape(-1, 3), direction_rad)[:, 0]
-    n = np.bincount(index, minlength=count)
-    mean = np.divide(np.bincount(index, weights=u, minlength=count), n, out=np.full(count, np.nan), where=n > 0)
-    return (np.arange(count) + 0.5) * height / count, mean, n
+    return np.asarray(points, np.float64).reshape(-1, 3) @ analysis.rotation_to_shear_frame(direction_rad).T
 
 
 def _profile(run: RunData, states, out: Path) -> Path:
@@ -294,7 +271,10 @@ def _profile(run: RunData, states, out: Path) -> Path:
         displacement = snap.get("displacement")
         if displacement is None:
             displacement = np.zeros_like(snap["position"])
-        z, u, _ = layer_profile(snap["position"], displacement, z_bottom, z_top, layer, run.shear_direction_rad)
+        count = max(1, int(round((z_top - z_bottom) / layer)))
+        mean_u, mean_z, _ = layers.layer_means(snap["position"], snap["radius"], displacement, z_bottom, z_top, count)
+        direction = analysis.rotation_to_shear_frame(run.shear_direction_rad)[0, :2]
+        z, u = mean_z - z_bottom, mean_u @ direction
         color = f"C{k % 10}"
         ax.plot(1e3 * u, 1e3 * z, "-o", ms=4, color=color, label=label)
         height = z_top - z_bottom

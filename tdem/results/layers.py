@@ -100,6 +100,30 @@ class Profile:
     uniformity: float
 
 
+def layer_means(position, radius, displacement, z_bottom: float, z_top: float, layers: int = LAYERS):
+    """Per slab (module docstring), ball-volume weighted: ((layers, 2) mean x-y displacement [m], (layers,)
+    mean centre height [m], (layers,) summed r^3 [m^3]), NaN where no centre lies in a slab.
+
+    Args:
+        position: (N, 3) current ball centres [m]; radius: (N,) [m] (volume weights);
+        displacement: (N, 2) or (N, 3) ball displacements since shear began [m] (x, y used);
+        z_bottom, z_top: current cap heights [m].
+    """
+    position = np.asarray(position, np.float64).reshape(-1, 3)
+    weight = np.asarray(radius, np.float64).reshape(-1) ** 3
+    moved = np.asarray(displacement, np.float64).reshape(len(position), -1)[:, :2]
+    edges = layer_edges(z_bottom, z_top, layers)
+    index = np.clip(np.searchsorted(edges, position[:, 2], side="right") - 1, 0, layers - 1)
+    total = np.bincount(index, weights=weight, minlength=layers)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_z = np.bincount(index, weights=weight * position[:, 2], minlength=layers) / total
+        mean_u = np.stack([np.bincount(index, weights=weight * moved[:, k], minlength=layers) / total
+                           for k in range(2)], axis=1)
+    mean_z[total == 0] = np.nan
+    mean_u[total == 0] = np.nan
+    return mean_u, mean_z, total
+
+
 def displacement_profile(position, radius, displacement, z_bottom: float, z_top: float, cap_bottom_displacement,
                          cap_top_displacement, *, layers: int = LAYERS) -> Profile:
     """Layer displacements, cap slips and uniformity (module docstring).
@@ -111,21 +135,10 @@ def displacement_profile(position, radius, displacement, z_bottom: float, z_top:
         cap_bottom_displacement, cap_top_displacement: (2,) or (3,) cap displacements since
             shear began [m] (x, y used).
     """
-    position = np.asarray(position, np.float64).reshape(-1, 3)
-    weight = np.asarray(radius, np.float64).reshape(-1) ** 3
-    moved = np.asarray(displacement, np.float64).reshape(len(position), -1)[:, :2]
+    mean_u, mean_z, total = layer_means(position, radius, displacement, z_bottom, z_top, layers)
     u_b = np.asarray(cap_bottom_displacement, np.float64)[:2]
     u_t = np.asarray(cap_top_displacement, np.float64)[:2]
     height = float(z_top) - float(z_bottom)
-    edges = layer_edges(z_bottom, z_top, layers)
-    index = np.clip(np.searchsorted(edges, position[:, 2], side="right") - 1, 0, layers - 1)
-    total = np.bincount(index, weights=weight, minlength=layers)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean_z = np.bincount(index, weights=weight * position[:, 2], minlength=layers) / total
-        mean_u = np.stack([np.bincount(index, weights=weight * moved[:, k], minlength=layers) / total
-                           for k in range(2)], axis=1)
-    mean_z[total == 0] = np.nan
-    mean_u[total == 0] = np.nan
     imposed = u_t - u_b
     magnitude = float(np.linalg.norm(imposed))
     nan = float("nan")
