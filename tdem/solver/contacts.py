@@ -11,8 +11,8 @@ here than storing them).
 
 import taichi as ti
 
-from tdem.solver import laws
-from tdem.solver.storage import F2, I1, I2, MASS, RADIUS, V2, W, X
+from tdem.solver import laws, periodic
+from tdem.solver.storage import F1, F2, I1, I2, MASS, RADIUS, V2, W, X
 from tdem.solver.storage import V as VEL
 from tdem.solver.laws import BALL_BALL, BALL_FACET, BALL_PEBBLE
 from tdem.solver.neighbors import ACTIVE, FORCE, PARTNER, ROLL, SHEAR, TORQUE
@@ -21,13 +21,17 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, start: I1, count: I1, sv: V2, si: I2,
-                    ball_count: ti.i32, grip_start: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
+def listed_contacts(law_key: ti.template(), cell_kind: ti.template(), params: F2, pv: V2, ps: F2, start: I1,
+                    count: I1, sv: V2, si: I2, image: I1, cell: F1, control: F1, ball_count: ti.i32,
+                    grip_start: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64, mi: ti.f64,
                     force: ti.template(), torque: ti.template()):
-    """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i."""
+    """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i. In a periodic
+    cell (``cell_kind``) the partner is its listed image, moving with the affine field relative to i."""
     for k in range(start[i], start[i] + count[i]):
         j = si[k, PARTNER]
         xj = pv[X, j]
+        if ti.static(cell_kind):
+            xj += periodic.image_shift(image[k], cell)
         branch = xj - xi
         rj = ps[RADIUS, j]
         reach = ri + rj
@@ -44,6 +48,8 @@ def listed_contacts(law_key: ti.template(), params: F2, pv: V2, ps: F2, start: I
             arm_j = point - xj
             wj = pv[W, j]
             rel_velocity = pv[VEL, j] + wj.cross(arm_j) - vi - wi.cross(arm_i)
+            if ti.static(cell_kind):
+                rel_velocity += periodic.affine_velocity(control, branch[2])
             family = BALL_BALL
             if j >= grip_start:
                 family = BALL_FACET  # glued balls and ridge pebbles are part of a cap

@@ -13,6 +13,7 @@ gravity included in F, v the last mid-step velocity.
 
 import taichi as ti
 
+from tdem.solver import periodic
 from tdem.solver.boundaries import damped
 from tdem.solver.storage import GRAVITY, BALL_FORCE, BALL_TORQUE, F1, F2, I2, INERTIA, MASS, NET_FORCE, RADIUS, REF, V2, W, X
 from tdem.solver.storage import V as VEL
@@ -22,9 +23,12 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def gather_and_integrate(pv: V2, ps: F2, sv: V2, rev: I2, motion: F1, control: F1, ball_count: ti.i32,
-                         alpha: ti.f64, dt: ti.f64):
+def gather_and_integrate(cell_kind: ti.template(), pv: V2, ps: F2, sv: V2, rev: I2, motion: F1, control: F1,
+                         ball_count: ti.i32, alpha: ti.f64, dt: ti.f64):
     """Sum each ball's loads in a fixed order (own sums, then its reverse slots ascending), then integrate it.
+
+    In a periodic cell (``cell_kind``) v is the velocity relative to the cell's affine field, which
+    carries the ball along too (tdem.solver.periodic): damping acts on v alone.
 
     pv[NET_FORCE, j] <- undamped resultant incl. gravity [N] (unbalanced-force measures).
     motion[0] <- max displacement since the last rebuild [m] (rebuild trigger),
@@ -48,6 +52,8 @@ def gather_and_integrate(pv: V2, ps: F2, sv: V2, rev: I2, motion: F1, control: F
         v = pv[VEL, j] + damped(force, pv[VEL, j], alpha) / mass * dt
         w = pv[W, j] + damped(torque, pv[W, j], alpha) / ps[INERTIA, j] * dt
         x = pv[X, j] + v * dt
+        if ti.static(cell_kind):
+            x += periodic.affine_velocity(control, pv[X, j][2]) * dt
         pv[VEL, j] = v
         pv[W, j] = w
         pv[X, j] = x

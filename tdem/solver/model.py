@@ -50,13 +50,16 @@ class Model:
     facet_names; facet_normal: (F, 3) f64 unit normals pointing into the domain.
     dt [s], gravity (3,) [m/s^2], local_damping [-], skin [m].
     rings: the ring stack, or None; pebble_offset (Q,) vec3 and ring_mass (R,) f64 on the device.
+    cell: (Lx, Ly, Lz) [m] of a periodic cell (tdem.solver.periodic: balls only, no facets, rings or
+    grips), or None.
     """
 
     def __init__(self, *, ball_count: int, radius: np.ndarray, mass: np.ndarray, inertia: np.ndarray,
                  family_params: np.ndarray, facet_names: tuple[str, ...],
                  facet_normal: np.ndarray, dt: float, gravity: np.ndarray, local_damping: float, skin: float,
                  initial_slots: int, rings: "RingGeometry | None" = None, grips=None,
-                 law_names: tuple[str, str, str] = ("rrlinear",) * 3, reorder: bool = True):
+                 law_names: tuple[str, str, str] = ("rrlinear",) * 3, reorder: bool = True,
+                 cell: tuple[float, float, float] | None = None):
         self.ball_count = int(ball_count)
         self.initial_radius = np.asarray(radius, np.float64)
         self.initial_mass = np.asarray(mass, np.float64)
@@ -71,6 +74,9 @@ class Model:
         self.initial_slots = int(initial_slots)
         self.reorder = bool(reorder)  # tdem.solver.reorder may move the balls into cell order
         self.rings = rings
+        self.cell = None if cell is None else tuple(float(c) for c in cell)
+        if self.cell is not None and (rings is not None or grips is not None or len(self.facet_names)):
+            raise ValueError("a periodic cell holds balls only: no facets, rings or cap grips")
         self.law_names = tuple(law_names)
         self.law_key = ",".join(self.law_names)  # the step kernel's template argument (tdem.solver.laws.family_laws)
         laws.family_laws(self.law_key)  # every name is registered
@@ -103,6 +109,10 @@ class Model:
                 "alpha": self.local_damping, "dt": self.dt}
 
     @property
+    def periodic(self) -> bool:
+        return self.cell is not None
+
+    @property
     def particle_count(self) -> int:
         return len(self.initial_radius)
 
@@ -127,7 +137,7 @@ GRIP_MASS = 1.0e20
 
 def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarray, *,
                 rings: RingGeometry | None = None, facet_names: tuple[str, ...] | None = None,
-                facet_normal: np.ndarray | None = None, grips=None) -> Model:
+                facet_normal: np.ndarray | None = None, grips=None, cell=None) -> Model:
     """Build the static model for balls (and the pebbles of optional rings)."""
     ball_radius = np.asarray(ball_radius, np.float64)
     ball_mass = sphere_mass(ball_radius, ball_density)
@@ -164,6 +174,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         reorder=config.neighbors.reorder,
         rings=rings,
         grips=grips,
+        cell=cell,
     )
 
 

@@ -64,16 +64,19 @@ class ContactSlots:
     the partner [N], [TORQUE] moment on the partner about its centre [N m]; si: (C, 3) i32:
     [PARTNER] particle index, [ACTIVE] 1 while in contact, [OWNER] the row's ball. C is the
     capacity. The attributes named after each quantity are host views (shear, roll, force,
-    torque, partner, active, owner).
+    torque, partner, active, owner). In a periodic cell, image (C,) i32 is each pair's image code
+    (tdem.solver.periodic); elsewhere it is one unused entry.
     """
 
     # What a checkpoint holds: the loads are rewritten by every step before they are read, the
     # owners follow from start.
     NAMES = ("start", "count", "partner", "shear", "roll", "active")
 
-    def __init__(self, ball_count: int, capacity: int):
+    def __init__(self, ball_count: int, capacity: int, *, periodic: bool = False):
         self.ball_count = ball_count
         self.capacity = max(int(capacity), 1)
+        self.periodic = periodic
+        self.image = scalars(ti.i32, self.capacity if periodic else 1)
         self.start = scalars(ti.i32, ball_count + 1)
         self.count = scalars(ti.i32, ball_count)
         self.sv = vectors(self.capacity, 4)
@@ -100,9 +103,13 @@ class ContactSlots:
         """(B,) partners listed in each row (a host copy of count)."""
         return self.count.to_numpy()[: self.ball_count]
 
+    def names(self) -> tuple[str, ...]:
+        """What a checkpoint holds of this list (NAMES, and the image codes in a periodic cell)."""
+        return self.NAMES + (("image",) if self.periodic else ())
+
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        """Fill from a checkpoint's ``slots_<name>`` arrays (NAMES)."""
-        for name in self.NAMES:
+        """Fill from a checkpoint's ``slots_<name>`` arrays (names())."""
+        for name in self.names():
             getattr(self, name).from_numpy(arrays[f"slots_{name}"])
         start = arrays["slots_start"]
         owner = np.zeros(self.capacity, np.int32)
@@ -114,7 +121,7 @@ class ContactSlots:
         """The list a checkpoint holds: CSR, or the per-ball rows (B, S) of checkpoints written
         before the list was CSR (converted: listed slots kept in row order)."""
         if arrays["slots_partner"].ndim == 1:
-            slots = cls(len(arrays["slots_count"]), len(arrays["slots_partner"]))
+            slots = cls(len(arrays["slots_count"]), len(arrays["slots_partner"]), periodic="slots_image" in arrays)
             slots.load_arrays(arrays)
             return slots
         count = arrays["slots_count"].astype(np.int32)

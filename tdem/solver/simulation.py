@@ -19,7 +19,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from tdem.solver import boundaries, contacts, integrate, neighbors, reorder, runtime
+from tdem.solver import boundaries, contacts, integrate, neighbors, periodic, reorder, runtime
 from tdem.solver.launch import check_arguments, launcher, read, read_vector
 from tdem.config import Config
 from tdem.solver.storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, MASS, RADIUS, V1, V2, V3, W, X
@@ -32,9 +32,9 @@ vec3 = ti.math.vec3
 
 
 @functools.cache
-def step_kernel(law_key: str, ring_kind: int):
-    """The step kernel of a law key (tdem.solver.laws.family_laws) and a ring kind (boundaries.RING_KINDS),
-    built once per process (compile-time choices closed over, not template arguments: a compute
+def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
+    """The step kernel of a law key (tdem.solver.laws.family_laws), a ring kind (boundaries.RING_KINDS)
+    and whether the balls are in a periodic cell (tdem.solver.periodic), built once per process (compile-time choices closed over, not template arguments: a compute
     graph takes only ndarrays and scalars).
 
     On the CPU the boundaries' loops after the gather (grips, rings, pebbles: at most a few
@@ -46,7 +46,7 @@ def step_kernel(law_key: str, ring_kind: int):
     @ti.kernel
     def step_kernel(# the State's arrays (State.step_arguments)
                     pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2, si: I2, rev: I2,
-                    fg: V2, fv: V3, fa: I2, near: I1, rv: V2, bv: V2, bi: I2, block: V2,
+                    fg: V2, fv: V3, fa: I2, near: I1, rv: V2, bv: V2, bi: I2, block: V2, image: I1, cell: F1,
                     # the Model's (Model.step_arguments)
                     pebble_offset: V1, ring_mass: F1, grip_offset: V1, grip_cap: I1,
                     ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
@@ -67,8 +67,8 @@ def step_kernel(law_key: str, ring_kind: int):
             mi = ps[MASS, i]
             force = vec3(0.0)
             torque = vec3(0.0)
-            contacts.listed_contacts(law_key, params, pv, ps, start, count, sv, si, ball_count, grip_start, dt, i, xi, vi, wi,
-                                     ri, mi, force, torque)
+            contacts.listed_contacts(law_key, periodic_cell, params, pv, ps, start, count, sv, si, image, cell, control,
+                                     ball_count, grip_start, dt, i, xi, vi, wi, ri, mi, force, torque)
             boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, near, facet_velocity, facet_count, dt, i,
                                             xi, vi, wi, ri, mi, force, torque)
             if ti.static(ring_kind == boundaries.SmoothRings.kind):
@@ -79,7 +79,9 @@ def step_kernel(law_key: str, ring_kind: int):
         # Control values are read inside the loops that use them: a kernel-scope local
         # computed from an ndarray between two loops does not reach the second loop on
         # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
-        integrate.gather_and_integrate(pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
+        integrate.gather_and_integrate(periodic_cell, pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
+        if ti.static(periodic_cell):
+            periodic.advance_cell(cell, control, dt)
         boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
         boundaries.CapGrips.advance(pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
                                     grip_count, serial)
@@ -116,9 +118,9 @@ class StepGraphs:
 
 
 @functools.cache
-def step_graphs(law_key: str, ring_kind: int) -> StepGraphs:
-    """The StepGraphs of step_kernel(law_key, ring_kind), built once per process."""
-    return StepGraphs(step_kernel(law_key, ring_kind))
+def step_graphs(law_key: str, ring_kind: int, periodic_cell: bool = False) -> StepGraphs:
+    """The StepGraphs of step_kernel(law_key, ring_kind, periodic_cell), built once per process."""
+    return StepGraphs(step_kernel(law_key, ring_kind, periodic_cell))
 
 
 class Simulation:
@@ -128,7 +130,9 @@ class Simulation:
         self.model = model
         self.state = state
         self.control = control
-        self.search = neighbors.NeighborSearch(model.particle_count, float(state.radii().max()), model.skin)
+        search = periodic.PeriodicSearch if model.periodic else neighbors.NeighborSearch
+        self.search = search(model.particle_count, float(state.radii().max()), model.skin)
+        self._cell_stress = periodic.CellStress(model.ball_count) if model.periodic else None
         self.reorderer = reorder.Reorderer()
         self._servo_out = ti.ndarray(ti.f64, shape=3)
         # How far the planes have travelled along their normals since the last rebuild [m]; inf once
@@ -146,6 +150,13 @@ class Simulation:
         """Rebuild the neighbour list now, carrying contact history across; first move the balls into
         cell order if their order has decayed (tdem.solver.reorder; not with neighbors.reorder = false)."""
         s, m = self.state, self.model
+        if m.periodic:  # wrapped into the cell first; not reordered (tdem.solver.periodic)
+            periodic.wrap_balls(s.pv, s.cell.unwrap, s.cell.cell, m.ball_count)
+            s.slots, s.reverse = self.search.rebuild_cell(s.pv, s.ps, s.cell.cell, s.cell.edges(), s.slots,
+                                                          s.reverse)
+            integrate.copy_positions(s.pv, m.particle_count)
+            s.needs_rebuild = False
+            return
         layout = self.search.layout(s.pv)  # moving the balls leaves it as it is
         if m.reorder and self.reorderer.decayed(s.pv, s.slots, m.ball_count, layout):
             self.reorderer.apply(s, layout)
@@ -193,6 +204,11 @@ class Simulation:
         displacement, speed = read(s.motion, 0), read(s.motion, 1)
         if not (math.isfinite(displacement) and math.isfinite(speed)):
             raise FloatingPointError("particle positions or velocities are not finite")
+        if m.periodic:
+            # A pair across the top also moves apart by the third edge's change; the balls move with
+            # the affine field too, at most |G| sz, and the edge at |G| sz (tdem.solver.periodic).
+            displacement += 0.5 * s.cell.edge_drift()
+            speed += 1.5 * float(np.linalg.norm(self.control.gradient)) * read(s.cell.cell, periodic.SZ)
         if s.needs_rebuild or displacement > 0.5 * m.skin:
             self.rebuild()
             # The speed record is empty until a step has run: check again after
@@ -220,10 +236,10 @@ class Simulation:
             count -= steps
 
     def _kernel(self):
-        return step_kernel(self.model.law_key, self.state.rings.kind)
+        return step_kernel(self.model.law_key, self.state.rings.kind, self.model.periodic)
 
     def _graphs(self) -> StepGraphs:
-        return step_graphs(self.model.law_key, self.state.rings.kind)
+        return step_graphs(self.model.law_key, self.state.rings.kind, self.model.periodic)
 
     def step_arguments(self) -> dict:
         """The step kernel's arguments by name: the model's, the state's (its contact list is replaced at
@@ -278,6 +294,11 @@ class Simulation:
                                                           m.grip_count, m.facet_count)
         return s.grips.load.to_numpy()
 
+    def cell_sums(self) -> tuple[np.ndarray, float]:
+        """A periodic cell's contacts now: ((3, 3) sum of f (x) d [N m], the servo's stiffness sum [N m^2])
+        in one launch and one read-back (tdem.solver.periodic.CellStress)."""
+        return self._cell_stress.sums(self)
+
     def facet_point(self, index: int) -> np.ndarray:
         """(3,) current point of facet ``index`` [m] (one element read, no kernel launch)."""
         return read_vector(self.state.planes.fg, index, boundaries.POINT)
@@ -303,7 +324,8 @@ class Simulation:
         arrays = [s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
                   s.planes.fg, s.planes.fv, s.planes.fa, s.planes.near, s.planes.block_load, s.rings.rv, s.rings.bv,
                   s.rings.bi,
-                  s.rings.block, self.model.pebble_offset, self.model.ring_mass]
+                  s.rings.block, self.model.pebble_offset, self.model.ring_mass, s.slots.image, s.cell.cell,
+                  s.cell.unwrap]
         grid = self.search.grid
         if grid is not None:
             arrays += [grid.cell_of, grid.cell_start, grid.cell_fill, grid.block_offset, grid.cell_particles]

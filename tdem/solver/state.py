@@ -17,6 +17,7 @@ from tdem.solver.storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, I
                       BallOrder, View, scalars, vectors)
 from tdem.solver.model import Model
 from tdem.solver.neighbors import INITIAL_REVERSE_CAPACITY, ContactSlots, ReverseList
+from tdem.solver.periodic import GRADIENT, PeriodicCell
 
 
 
@@ -70,13 +71,16 @@ class State:
         self.planes = self.boundaries[0]
         self.rings = self.boundaries[1] if len(self.boundaries) > 1 else None
         self.grips = self.boundaries[2]
+        self.cell = PeriodicCell(model)
+        if model.periodic:
+            self.boundaries = (*self.boundaries, self.cell)
         # The boundaries' quantities by their checkpoint names (one View each: ball views map ids).
         self.boundary_views = {key: view for boundary in self.boundaries for key, view in boundary.views().items()}
         for key, view in self.boundary_views.items():
             setattr(self, key, view)
         for name in (*self.VIEWS, *self.boundary_views):
             getattr(self, name).order = self.order
-        self.slots = ContactSlots(b, model.initial_slots * b)
+        self.slots = ContactSlots(b, model.initial_slots * b, periodic=model.periodic)
         self.reverse = ReverseList(p, INITIAL_REVERSE_CAPACITY)
         self.step = 0
         self.steps_to_check = 0
@@ -89,7 +93,7 @@ class State:
         return {"pv": self.pv, "ps": self.ps, "motion": self.motion, "start": slots.start, "count": slots.count,
                 "sv": slots.sv, "si": slots.si, "rev": self.reverse.rev, "fg": planes.fg, "fv": planes.fv,
                 "fa": planes.fa, "near": planes.near, "rv": rings.rv, "bv": rings.bv, "bi": rings.bi,
-                "block": rings.block}
+                "block": rings.block, "image": slots.image, "cell": self.cell.cell}
 
     def radii(self) -> np.ndarray:
         """(P,) current radii [m] (a host copy, balls by id)."""
@@ -110,7 +114,7 @@ class State:
         """Every dynamic quantity as numpy arrays (exact copies)."""
         out = {name: getattr(self, name).to_numpy() for name in self.ARRAYS}
         out.update({key: view.to_numpy() for key, view in self.boundary_views.items()})
-        for name in self.SLOT_ARRAYS:
+        for name in self.slots.names():
             out[f"slots_{name}"] = getattr(self.slots, name).to_numpy()
         out["counters"] = np.array([self.step, self.steps_to_check, int(self.needs_rebuild)], np.int64)
         if self.order.ids is not None:  # the slots are in device order
@@ -136,8 +140,10 @@ class Control:
     prescribed velocity while kinematic (R, 3) [m/s] (x-y used; zero holds it), and the active
     contact-family table (3, 7) (e.g. frictionless expansion).
 
-    Device arrays: facet_velocity_d (F,) vec3, ring_drive_d (R,) vec3, values (4,) f64 (GRAVITY..,
-    RINGS_FREE), params (3, 9) f64 (the table with tdem.solver.laws.with_derived columns).
+    In a periodic cell, the velocity gradient of its affine field (3,) [1/s] (tdem.solver.periodic).
+
+    Device arrays: facet_velocity_d (F,) vec3, ring_drive_d (R,) vec3, values (7,) f64 (GRAVITY..,
+    RINGS_FREE, GRADIENT..), params (3, 9) f64 (the table with tdem.solver.laws.with_derived columns).
     """
 
     def __init__(self, facet_velocity: np.ndarray, gravity=(0.0, 0.0, 0.0), rings_free: bool = True,
@@ -150,9 +156,9 @@ class Control:
         self.grip_shift_d = vectors(len(self.facet_velocity))
         self.ring_drive = np.zeros((int(ring_count), 3))
         self.ring_drive_d = vectors(ring_count)
-        self.values = scalars(ti.f64, 4)
+        self.values = scalars(ti.f64, GRADIENT + 3)
         self.params = scalars(ti.f64, 3, laws.DEVICE_PARAM_COUNT)
-        self._values = np.zeros(4)
+        self._values = np.zeros(GRADIENT + 3)
         self.gravity = gravity
         self.rings_free = rings_free
         self.family_params = np.zeros((3, 7)) if family_params is None else family_params
@@ -188,6 +194,16 @@ class Control:
     @gravity.setter
     def gravity(self, value) -> None:
         self._values[GRAVITY:GRAVITY + 3] = [float(g) for g in value]
+        self.values.from_numpy(self._values)
+
+    @property
+    def gradient(self) -> np.ndarray:
+        """(3,) dvx/dz, dvy/dz, dvz/dz of a periodic cell's affine field [1/s]."""
+        return self._values[GRADIENT:GRADIENT + 3].copy()
+
+    @gradient.setter
+    def gradient(self, value) -> None:
+        self._values[GRADIENT:GRADIENT + 3] = [float(g) for g in value]
         self.values.from_numpy(self._values)
 
     @property
