@@ -40,14 +40,45 @@ class Specimen:
     initial_scale: float
     rings: RingGeometry
 
+    periodic = False  # tdem.apparatus.cell.Cell: the periodic cell, driven through the same four calls
+
+    def vertical(self, sim: Simulation) -> tuple[float, float, float]:
+        """(vertical stress on the top cap [Pa], height between the caps [m], summed top-cap contact
+        stiffness [N/m]) now."""
+        load, stiffness, height = sim.cap_state(CAP_TOP, CAP_BOTTOM)
+        return float(load / self.area), float(height), float(stiffness)
+
+    def set_top_velocity(self, sim: Simulation, velocity: float) -> None:
+        """The top cap's z velocity [m/s] from the next step."""
+        sim.control.set_facet_velocity(CAP_TOP, np.array([0.0, 0.0, velocity]))
+
+    def set_bottom_velocity(self, sim: Simulation, velocity: np.ndarray) -> None:
+        """The bottom cap's velocity (3,) [m/s] from the next step."""
+        sim.control.set_facet_velocity(CAP_BOTTOM, velocity)
+
+    def cap_points(self, sim: Simulation) -> np.ndarray:
+        """(2, 3) the bottom and top caps' points now [m]."""
+        return sim.state.facet_point.to_numpy()[[CAP_BOTTOM, CAP_TOP]]
+
+    def bottom_point(self, sim: Simulation) -> np.ndarray:
+        """(3,) the bottom cap's point now [m] (one element read)."""
+        return sim.facet_point(CAP_BOTTOM)
+
 
 def ball_radii(config: Config, rng: np.random.Generator, grip_volume: float = 0.0) -> np.ndarray:
     """Radii [m] sampled from the grading; the count fills the mould at the target porosity (the
     solid volume of any cap grips, ``grip_volume`` [m^3], counted as part of the fill)."""
     spec = config.specimen
-    g = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
     mould = placement.Cylinder(0.5 * spec.diameter, 0.0, spec.mould_height)
-    solid = max((1.0 - spec.porosity) * mould.volume - grip_volume, 0.0)
+    return ball_count_radii(config, rng, mould.volume, grip_volume)
+
+
+def ball_count_radii(config: Config, rng: np.random.Generator, volume: float, grip_volume: float = 0.0) -> np.ndarray:
+    """Radii [m] sampled from the grading, as many as fill ``volume`` [m^3] at the target porosity
+    (less any grips' solid volume), or specimen.particle_count."""
+    spec = config.specimen
+    g = grading.Grading(spec.grading.sieve_size, spec.grading.percent_passing, spec.grading.scale)
+    solid = max((1.0 - spec.porosity) * volume - grip_volume, 0.0)
     count = spec.particle_count or int(round(grading.count_for_volume(g, solid)))
     return grading.sample_radii(g, count, rng)
 

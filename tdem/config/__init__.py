@@ -48,6 +48,7 @@ RENDER_COLORS = ("displacement", "velocity", "radius")  # tdem render --color-by
 FORCE_SELECTIONS = ("all", "above_mean", "none")  # viz.forces: contacts rerun logs
 FRAME_FORCE_SELECTIONS = ("all", "above_mean")  # contacts a force frame draws
 WAIT_POLICIES = ("active", "passive")  # simulation.wait_policy: how idle cores wait (tdem.solver.awake)
+SPECIMEN_KINDS = ("cylinder", "periodic")  # specimen.kind: the apparatus, or a periodic cell (tdem.apparatus.cell)
 RING_GEOMETRIES = ("pebble", "smooth")  # ring.kind: clumps of pebbles or exact cylinder bands
 RING_MOTIONS = ("free", "driven")  # ring.motion: what moves the rings in shear (tdem.apparatus.rings)
 RERUN_SERVE_PORT = 9877  # rerun = serve: not 9876, the viewer's own (`rerun URL` would hand the stream to itself)
@@ -253,8 +254,15 @@ class GradingConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SpecimenConfig:
-    """The cylindrical specimen: mould, grading and generation porosity (paper defaults)."""
+    """The specimen: the apparatus's cylinder (mould, grading and generation porosity: paper defaults) or
+    a periodic cell of the same grading."""
 
+    kind: str = _f("cylinder", choices=SPECIMEN_KINDS,
+                   doc="cylinder: the VDDCSS apparatus, caps and ring stack; periodic: a periodic cell of the same "
+                       "grading, porosity and height with no caps or rings, consolidated and sheared by its "
+                       "velocity gradient (Lees-Edwards images; no gravity)")
+    cell_width: float = _f(0.0, min=0.0, doc="the periodic cell's side in x and y [m]; 0 = the side of a square of "
+                                             "the cylinder's cross-section (the same volume and ball count)")
     diameter: float = _f(0.070, gt=0.0, doc="[m]")
     mould_height: float = _f(0.022, gt=0.0, doc="generation height [m]")
     ring_cover: float = _f(1.1, min=1.0, doc="ring stack height / mould height (room to relax) [-]")
@@ -441,6 +449,8 @@ def _check_whole(config: Config, problems: list[str]) -> None:
             problems.append("specimen.grading.percent_passing: needs one value per sieve_size")
         else:
             _check_grading(config.specimen, problems)
+        if config.specimen.kind == "periodic":
+            _check_cell(config, problems)
         ring = config.ring
         if ring.pebble_radius and ring.pebble_radius < 0.5 * ring.height:
             problems.append("ring.pebble_radius: must be >= half the ring height, or rows leave gaps")
@@ -513,6 +523,38 @@ def _check_grading(spec: SpecimenConfig, problems: list[str]) -> None:
         problems.append(f"specimen.diameter: a {spec.diameter * 1e3:g} mm x {spec.mould_height * 1e3:g} mm mould "
                         f"cannot hold balls up to {largest * 1e3:.3g} mm across (needs a diameter of at least "
                         "two and a height of at least one largest ball)")
+
+
+# A periodic cell's side holds at least this many of its largest balls (diameter plus skin): the
+# neighbour search's three cells a side (tdem.solver.periodic.MIN_CELLS), each at least the largest
+# cutoff (the skin is 0.2 of the smallest radius: at most a tenth of the largest diameter).
+CELL_SIDE_BALLS = 3.3
+
+
+def _check_cell(config: Config, problems: list[str]) -> None:
+    """What a periodic cell cannot have: gravity, cap grips, driven rings, facets, sides under
+    CELL_SIDE_BALLS largest balls."""
+    spec = config.specimen
+    if any(config.simulation.gravity):
+        problems.append("simulation.gravity: a periodic cell has no floor to settle on; set [0, 0, 0]")
+    if config.caps.kind != "flat":
+        problems.append(f"caps.kind: a periodic cell has no caps ({config.caps.kind!r} given)")
+    if config.ring.motion != "free":
+        problems.append("ring.motion: a periodic cell has no rings to drive")
+    if config.facets:
+        problems.append("facets: a periodic cell has no walls")
+    if spec.grading.sieve_size:
+        largest = spec.grading.scale * max(spec.grading.sieve_size)
+        width = cell_width(spec)
+        for key, side in (("specimen.cell_width", width), ("specimen.mould_height", spec.mould_height)):
+            if side < CELL_SIDE_BALLS * largest:
+                problems.append(f"{key}: the cell's {side * 1e3:.3g} mm side must hold {CELL_SIDE_BALLS} of its "
+                                f"largest balls ({largest * 1e3:.3g} mm): a ball would meet two images of another")
+
+
+def cell_width(spec: SpecimenConfig) -> float:
+    """The periodic cell's side in x and y [m] (specimen.cell_width, or the square of the cylinder's area)."""
+    return spec.cell_width or math.sqrt(math.pi) * 0.5 * spec.diameter
 
 
 def _normalised(config: Config) -> Config:

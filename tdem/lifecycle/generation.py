@@ -13,7 +13,6 @@ import math
 
 import numpy as np
 
-from tdem.apparatus.specimen import CAP_TOP
 from tdem.lifecycle.stages import (Run, Servo, Stage, hold_planes_before_grips, max_overlap_ratio, preparation_params,
                                    seats_grips, specimen_porosity)
 from tdem.solver import laws
@@ -188,7 +187,7 @@ class GenerateStage(Stage):
 
     def finish(self, run: Run) -> None:
         run.sim.set_friction(self.working_params)
-        run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+        run.specimen.set_top_velocity(run.sim, 0.0)
 
     def stop_condition(self) -> str:
         cfg = self.config

@@ -14,8 +14,7 @@ import math
 import numpy as np
 
 from tdem.apparatus import rings as ring_motion
-from tdem.apparatus.specimen import CAP_BOTTOM, CAP_TOP
-from tdem.lifecycle.stages import Run, Servo, Stage, log_fraction, cap_state
+from tdem.lifecycle.stages import Run, Servo, Stage, ball_positions, cap_state, log_fraction
 
 class SettleStage(Stage):
     """Gravity on; done when the mean unbalanced-force ratio is below `ratio`. The top cap keeps the
@@ -27,7 +26,7 @@ class SettleStage(Stage):
         super().setup(run)
         run.sim.control.gravity = tuple(float(g) for g in run.sim.model.gravity)
         run.sim.control.rings_free = False
-        run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+        run.specimen.set_top_velocity(run.sim, 0.0)
         self.ratio = math.inf
         self.servo = Servo(run.config.servo)
         self.min_stress = math.inf  # the least top-cap stress seen at a servo update [Pa]
@@ -56,7 +55,7 @@ class SettleStage(Stage):
         return self.ratio < self.config.ratio
 
     def finish(self, run: Run) -> None:
-        run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+        run.specimen.set_top_velocity(run.sim, 0.0)
 
     def stop_condition(self) -> str:
         return f"stops when the unbalanced ratio is below {self.config.ratio:g}"
@@ -170,16 +169,15 @@ class ShearStage(Stage):
         self.servo = Servo(run.config.servo)
         self.servo.update(run, self.target)
         if cfg.mode == "constant_volume":
-            run.sim.control.set_facet_velocity(CAP_TOP, np.zeros(3))
+            run.specimen.set_top_velocity(run.sim, 0.0)
         if run.height_reference is None:
             run.height_reference = self.servo.height
-        caps = run.sim.state.facet_point.to_numpy()
-        run.shear_start = caps[CAP_BOTTOM].copy()
-        run.shear_start_top = caps[CAP_TOP].copy()
-        run.shear_start_position = run.sim.state.position.to_numpy()[: run.sim.model.ball_count].copy()
+        caps = run.specimen.cap_points(run.sim)
+        run.shear_start = caps[0].copy()
+        run.shear_start_top = caps[1].copy()
+        run.shear_start_position = ball_positions(run.sim)
         if not run.sim.control.rings_free:
-            self.ring_shares = ring_motion.drive_shares(run.specimen.rings.z_center, caps[CAP_BOTTOM][2],
-                                                         caps[CAP_TOP][2])
+            self.ring_shares = ring_motion.drive_shares(run.specimen.rings.z_center, caps[0][2], caps[1][2])
         run.shear_direction = math.radians(cfg.direction_deg)
         run.shear_signed = cfg.path in ("monotonic", "cyclic")
         self.along = np.array([math.cos(run.shear_direction), math.sin(run.shear_direction), 0.0])
@@ -206,7 +204,7 @@ class ShearStage(Stage):
             rate_along, rate_across = d_along * self.omega, d_across * self.omega
         height = self.servo.height
         velocity = height * (rate_along * self.along + rate_across * self.across)
-        run.sim.control.set_facet_velocity(CAP_BOTTOM, velocity)
+        run.specimen.set_bottom_velocity(run.sim, velocity)
         if len(self.ring_shares):
             run.sim.control.set_ring_drive(ring_motion.ring_drive(self.ring_shares, velocity))
 
@@ -219,7 +217,7 @@ class ShearStage(Stage):
             self.servo.update(run, self.target)
         else:
             self.servo.stress, self.servo.height, _ = cap_state(run)
-        bottom = run.sim.facet_point(CAP_BOTTOM)
+        bottom = run.specimen.bottom_point(run.sim)
         self.strain = float((bottom - run.shear_start) @ self.along / self.servo.height)
         self._set_cap_velocity(run)
 

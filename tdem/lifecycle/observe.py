@@ -14,6 +14,8 @@ import numpy as np
 
 from tdem.apparatus import rings as ring_stack
 from tdem.results import analysis, layers, measure
+from tdem.apparatus.cell import cap_points as cell_points
+from tdem.solver import periodic
 from tdem.solver.simulation import Simulation
 
 
@@ -30,6 +32,10 @@ class Snapshot:
     ring_position: (R, 3) [m]; ring_force: (R, 3) each ring's force on the sand [N]
     (tdem.apparatus.rings.ring_force: x, y, radial push).
     grip_position: (G, 3), grip_radius: (G,) the caps' glued balls or ridge pebbles [m] (solid in the layers).
+    In a periodic cell (tdem.apparatus.cell): facet_point holds the cell's bottom and top points,
+    facet_load the forces sigma e_z A on them; unwrap (N, 3) what wrapping took off each ball's
+    position [m]; cell_stress (3, 3) the cell's Love-Weber stress, its kinetic part (1/V) sum m v v
+    in cell_kinetic_stress (compression positive) [Pa].
     """
 
     step: int
@@ -54,6 +60,14 @@ class Snapshot:
     ring_force: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     grip_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     grip_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    unwrap: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    cell_stress: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    cell_kinetic_stress: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+
+    def unwrapped(self) -> np.ndarray:
+        """(N, 3) ball centres with what a periodic cell's wrapping took off put back [m] (displacements
+        are measured from these)."""
+        return self.position + self.unwrap if len(self.unwrap) else self.position
 
 
 def read_snapshot(sim: Simulation) -> Snapshot:
@@ -67,6 +81,9 @@ def read_snapshot(sim: Simulation) -> Snapshot:
     rows, partner, index = s.live_pairs()
     force = slots.force.to_numpy()[index]
     branch = position_all[partner] - position[rows]
+    if m.periodic:  # each pair's listed image (tdem.solver.periodic)
+        edges = s.cell.edges()
+        branch += periodic.image_shifts(slots.image.to_numpy()[index], edges)
     distance = np.linalg.norm(branch, axis=1)
     normal = branch / np.where(distance > 0, distance, 1.0)[:, None]
     overlap = radius[rows] + radius[partner] - distance
@@ -99,7 +116,7 @@ def read_snapshot(sim: Simulation) -> Snapshot:
         outward = planar / np.linalg.norm(planar, axis=1, keepdims=True)
         r_point = position[r_rows].copy()
         r_point[:, :2] = ring_xy[ring_of] + m.rings.inner_radius * outward
-    ring_position = s.ring_position.to_numpy()[:ring_count]
+    ring_position = s.ring_position.to_numpy()[:ring_count] if m.rings is not None else np.zeros((0, 3))
     wall_point = point[~is_ball]
     if m.rings is not None and m.rings.smooth:
         ring_force = ring_stack.ring_force(ring_count, ring_of, r_point, r_force, ring_position)
@@ -109,6 +126,17 @@ def read_snapshot(sim: Simulation) -> Snapshot:
                                            -force[~is_ball][pebble_contact], ring_position)
     else:
         ring_force = np.zeros((0, 3))
+    cell = {}
+    if m.periodic:
+        volume = float(edges[0] * edges[1] * edges[4])
+        velocity = s.velocity.to_numpy()[:b]
+        kinetic = np.einsum("n,ni,nj->ij", s.mass.to_numpy()[:b], velocity, velocity) / volume
+        contact = np.einsum("ci,cj->ij", force, branch) / volume
+        stress = 0.5 * (contact + contact.T) + kinetic
+        facet_point = cell_points(edges)
+        area = float(edges[0] * edges[1])
+        cell = dict(unwrap=periodic.unwrap_offsets(s.ball_unwrap.to_numpy()[:b], edges), cell_stress=stress, cell_kinetic_stress=kinetic,
+                    facet_load=np.array([-stress[:, 2] * area, stress[:, 2] * area]))
     return Snapshot(
         step=s.step, time=sim.time,
         position=position, velocity=s.velocity.to_numpy()[:b], spin=s.spin.to_numpy()[:b], radius=radius[:b],
@@ -122,10 +150,11 @@ def read_snapshot(sim: Simulation) -> Snapshot:
         wall_kind=np.concatenate([np.where(grip_partner, 1, 0).astype(np.int8), np.ones(len(f_rows), np.int8),
                                   np.full(len(r_rows), 2, np.int8)]),
         wall_index=np.concatenate([wall_partner, f_cols, ring_of]),
-        facet_point=facet_point, facet_load=sim.facet_loads(),
+        facet_point=facet_point, facet_load=cell.pop("facet_load", None) if cell else sim.facet_loads(),
         ring_position=ring_position, ring_force=ring_force,
         grip_position=position_all[m.grip_start:m.grip_start + m.grip_count],
         grip_radius=radius[m.grip_start:m.grip_start + m.grip_count],
+        **cell,
     )
 
 
@@ -229,3 +258,80 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
     arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
               "layer_porosity": layer_porosity, "ring_force": snap.ring_force}
     return SpecimenMeasurement(values=values, measure_stress=stress, arrays=arrays)
+
+
+def measure_cell(snap: Snapshot, previous: Snapshot | None, *, area: float, bottom_start: np.ndarray,
+                 height_reference: float | None, direction_rad: float, signed: bool,
+                 shear_start_position: np.ndarray | None = None) -> SpecimenMeasurement:
+    """measure_specimen's quantities for a periodic cell (tdem.apparatus.cell), from the whole cell.
+
+    The stresses are the cell's Love-Weber average with its kinetic part; porosity, coordination
+    number (contacts per ball, 2 C / N) and the strain rate (best fit of the balls' velocities,
+    wrapped positions in the affine field) are the whole cell's, so measure_stress holds one
+    region. The layer profile takes each ball's unwrapped position (its displacement since shear
+    began across the boundaries) against the cell's own frame, the bottom images still and the top
+    ones moved by the third edge's change.
+    """
+    bottom, top = snap.facet_point[0], snap.facet_point[1]
+    height = float(top[2])
+    stress = snap.cell_stress
+    displacement = (bottom - bottom_start)[:2]
+    tau = stress[:2, 2]
+    vertical = float(stress[2, 2])
+    direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
+    if signed:
+        gamma, shear = float(displacement @ direction / height), float(tau @ direction)
+    else:
+        gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
+    position = snap.unwrapped()
+    # Branch lengths from the contact points (a pair's image is in its point): |point - x_i| = r_i - overlap / 2.
+    arm = np.linalg.norm(snap.contact_point - snap.position[snap.contact_i], axis=1)
+    distance = snap.radius[snap.contact_j] - snap.radius[snap.contact_i] + 2.0 * arm
+    lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
+    solid = 4.0 / 3.0 * np.pi * float(np.sum(snap.radius**3)) - float(np.sum(lens))
+    layer_porosity = layers.layer_porosity(snap.position, snap.radius, 0.0, height, area,
+                                           contact_point=snap.contact_point, contact_overlap_volume=lens)
+    profile = None
+    if shear_start_position is not None and len(shear_start_position) == len(position):
+        profile = layers.displacement_profile(position, snap.radius, position - shear_start_position, 0.0, height,
+                                              np.zeros(2), -displacement)
+    nan = float("nan")
+    # The lab velocity: each ball's own plus the affine field's (the cell's rate since the last record).
+    if previous is not None and previous.time < snap.time and len(previous.position) == len(snap.position):
+        rate_velocity = (position - previous.unwrapped()) / (snap.time - previous.time)
+    else:
+        rate_velocity = snap.velocity
+    strain_rate = measure.strain_rate(position, rate_velocity)
+    principal = analysis.principal_stresses(stress).values
+    normal_force = np.abs(np.einsum("ij,ij->i", snap.contact_force, snap.contact_normal))
+    rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=direction_rad)
+    xi_boundary = nan
+    if previous is not None and previous.step < snap.step:
+        d_shear = (bottom - previous.facet_point[0])[:2]
+        d_height = height - float(previous.facet_point[1][2])
+        if np.any(d_shear) or d_height:
+            xi_boundary = float(analysis.xi_from_boundary(d_shear, d_height, height, direction_rad))
+    ball_count = len(snap.position)
+    values = {
+        "time": snap.time, "step": snap.step,
+        "shear_strain": gamma, "shear_strain_x": float(displacement[0] / height),
+        "shear_strain_y": float(displacement[1] / height),
+        "vertical_stress": vertical, "shear_stress": shear,
+        "shear_stress_x": float(tau[0]), "shear_stress_y": float(tau[1]),
+        "stress_ratio": shear / vertical if vertical > 0 else nan,
+        "volumetric_strain": -(height - height_reference) / height_reference if height_reference else nan,
+        "height": height,
+        "porosity": 1.0 - solid / (area * height),
+        "coordination_number": 2.0 * len(snap.contact_i) / ball_count if ball_count else 0.0,
+        "psi_deg": float(analysis.psi_deg(stress, direction_rad)),
+        "xi_deg": float(analysis.xi_deg(strain_rate, direction_rad)) if np.any(strain_rate) else nan,
+        "sigma_1": float(principal[0]), "sigma_2": float(principal[1]), "sigma_3": float(principal[2]),
+        "xi_boundary_deg": xi_boundary,
+        "force_orientation_deg": analysis.rose_principal_deg(rose),
+        "shear_stress_top": shear, "shear_stress_bottom": shear,
+        "slip_bottom": profile.slip_bottom if profile else nan, "slip_top": profile.slip_top if profile else nan,
+        "uniformity": profile.uniformity if profile else nan,
+    }
+    arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
+              "layer_porosity": layer_porosity}  # no rings: no ring_force
+    return SpecimenMeasurement(values=values, measure_stress=stress[None], arrays=arrays)

@@ -234,7 +234,7 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
             source = _from_source(config, options)
 
     with Interrupts.held():  # a signal now is delivered after the import, as Interrupted (Taichi loads here)
-        from tdem.apparatus import specimen
+        from tdem.apparatus import cell, specimen
         from tdem.lifecycle import procedure, results_file, sinks as sink_types, stages
         from tdem.lifecycle.reporters import ReporterSink
         from tdem.solver import awake, runtime, simulation
@@ -244,7 +244,8 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
     names = tuple(s.name for s in stage_list)
     if config.specimen is not None:
         try:
-            sim, spec = specimen.build_specimen(config)
+            build = cell.build_cell if config.specimen.kind == "periodic" else specimen.build_specimen
+            sim, spec = build(config)
         except ValueError as err:  # e.g. more balls than the mould can hold
             raise ConfigError([f"specimen: {err}"]) from None
     else:

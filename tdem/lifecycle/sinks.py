@@ -41,7 +41,12 @@ class Recorder:
         self.snapshot = observe.read_snapshot(run.sim)
         self.step = run.sim.state.step
         self.measurement = None
-        if run.specimen is not None:
+        if run.specimen is not None and run.specimen.periodic:
+            self.measurement = observe.measure_cell(
+                self.snapshot, self.previous, area=run.specimen.area, bottom_start=run.shear_start,
+                height_reference=run.height_reference, direction_rad=run.shear_direction, signed=run.shear_signed,
+                shear_start_position=run.shear_start_position)
+        elif run.specimen is not None:
             self.measurement = observe.measure_specimen(
                 self.snapshot, self.previous, area=run.specimen.area, specimen_radius=run.specimen.radius,
                 cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP,
@@ -131,7 +136,7 @@ class SeriesSink(Sink):
         self._last_snapshot = step
         snap = self.recorder.snapshot
         start = getattr(run, "stage_start_position", None)
-        displacement = snap.position - start if start is not None and len(start) == len(snap.position) \
+        displacement = snap.unwrapped() - start if start is not None and len(start) == len(snap.position) \
             else np.zeros_like(snap.position)
         top = snap.facet_point[CAP_TOP]
         grips = {"grip_position": snap.grip_position, "grip_radius": snap.grip_radius} if len(snap.grip_radius) else {}
@@ -144,13 +149,20 @@ class SeriesSink(Sink):
             "contact_point": snap.contact_point,
         }, {
             "time": snap.time, "stage": run.stage_names[stage_index],
-            "ring_inner_radius": run.specimen.rings.inner_radius, "ring_height": run.specimen.rings.height,
+            **specimen_attrs(run.specimen),
             "cap_top_z": float(top[2]), "cap_bottom_position": snap.facet_point[CAP_BOTTOM],
             "specimen_radius": run.specimen.radius, **(extra or {}),
         })
 
     def close(self) -> None:
         pass
+
+
+def specimen_attrs(spec) -> dict:
+    """A snapshot's attributes of its specimen: the rings' face and height, or the periodic cell's side."""
+    if spec.periodic:
+        return {"cell_width": spec.width}
+    return {"ring_inner_radius": spec.rings.inner_radius, "ring_height": spec.rings.height}
 
 
 class TrajectorySink(Sink):
@@ -356,12 +368,17 @@ def frame_from_record(run, recorder: Recorder):
     rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=run.shear_direction)
     values = recorder.measurement.values if recorder.measurement else {}
     spec = run.specimen
+    ends = snap.position[snap.contact_j]
+    if spec.periodic:  # a partner may be an image across a boundary: draw to the mirror of the contact point
+        ends = 2.0 * snap.contact_point - snap.position[snap.contact_i]
+    rings = spec.rings
     return Frame(
         step=snap.step, time=snap.time, stage=run.stage_names[run.stage_index],
         position=snap.position, radius=snap.radius, displacement=displacement, velocity=snap.velocity,
-        contact_segments=np.stack([snap.position[snap.contact_i], snap.position[snap.contact_j]], axis=1),
+        contact_segments=np.stack([snap.position[snap.contact_i], ends], axis=1),
         contact_force=normal_force, ring_position=snap.ring_position,
-        ring_inner_radius=spec.rings.inner_radius, ring_height=spec.rings.height,
+        ring_inner_radius=rings.inner_radius if rings else spec.radius,
+        ring_height=rings.height if rings else 0.1 * spec.mould_height,
         cap_top_z=float(snap.facet_point[CAP_TOP][2]), cap_bottom_position=snap.facet_point[CAP_BOTTOM],
         specimen_radius=spec.radius,
         scalars={k: float(values[k]) for k in SERIES_SCALARS if k in values and np.isfinite(values[k])},

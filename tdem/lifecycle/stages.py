@@ -204,6 +204,17 @@ class CycleStage(Stage):
         return min(1.0, self.taken(run) / max(self.config.steps, 1))
 
 
+def ball_positions(sim: Simulation) -> np.ndarray:
+    """(B, 3) ball centres now, unwrapped in a periodic cell (what displacements are measured from)."""
+    b = sim.model.ball_count
+    position = sim.state.position.to_numpy()[:b]
+    if not sim.model.periodic:
+        return position
+    from tdem.solver.periodic import unwrap_offsets
+
+    return position + unwrap_offsets(sim.state.ball_unwrap.to_numpy()[:b], sim.state.cell.edges())
+
+
 def check_state(sim: Simulation) -> str | None:
     """A cause of failure if any ball has a non-finite position or velocity."""
     b = sim.model.ball_count
@@ -276,7 +287,7 @@ def run_stages(run: Run, stages: list, *, monitor: Monitor | None = None, resume
         else:
             wall_start = time.perf_counter()
             stage.setup(run)
-            run.stage_start_position = sim.state.position.to_numpy()[: sim.model.ball_count]
+            run.stage_start_position = ball_positions(sim)
             if index == 0:
                 _record(run, index)
                 monitor.recorded(run)
@@ -313,7 +324,10 @@ def run_stages(run: Run, stages: list, *, monitor: Monitor | None = None, resume
 
 
 def escaped(run: Run) -> str | None:
-    """A cause of failure if balls left the specimen: past the ring face or the caps."""
+    """A cause of failure if balls left the specimen: past the ring face or the caps (none can leave a
+    periodic cell)."""
+    if run.specimen.periodic:
+        return None
     sim, rings = run.sim, run.specimen.rings
     b = sim.model.ball_count
     x = sim.state.position.to_numpy()[:b]
@@ -346,9 +360,9 @@ def _record(run: Run, stage_index: int) -> None:
 
 
 def cap_state(run: Run) -> tuple[float, float, float]:
-    """(vertical stress on the top cap [Pa], height [m], summed top-cap contact stiffness [N/m])."""
-    load, stiffness, height = run.sim.cap_state(CAP_TOP, CAP_BOTTOM)
-    return float(load / run.specimen.area), float(height), float(stiffness)
+    """(vertical stress on the top cap [Pa], height [m], summed top-cap contact stiffness [N/m]), or a
+    periodic cell's (tdem.apparatus.cell)."""
+    return run.specimen.vertical(run.sim)
 
 
 class Servo:
@@ -364,7 +378,7 @@ class Servo:
         self.stress, self.height, stiffness = cap_state(run)
         v, self.integral = boundaries.servo_update(self.config, target, self.stress, run.specimen.area, stiffness,
                                                    self.integral, run.sim.model.dt)
-        run.sim.control.set_facet_velocity(CAP_TOP, np.array([0.0, 0.0, v]))
+        run.specimen.set_top_velocity(run.sim, v)
 
 
 def max_overlap_ratio(sim: Simulation) -> float:
@@ -403,6 +417,10 @@ def specimen_porosity(run: Run, region: str) -> float:
 
     snap = observe.read_snapshot(run.sim)
     bottom, top = snap.facet_point[CAP_BOTTOM], snap.facet_point[CAP_TOP]
+    if run.specimen.periodic:  # the whole cell, whatever the region
+        m = observe.measure_cell(snap, None, area=run.specimen.area, bottom_start=bottom, height_reference=None,
+                                 direction_rad=0.0, signed=True)
+        return float(m.values["porosity"])
     if region == "spheres":
         m = observe.measure_specimen(snap, None, area=run.specimen.area, specimen_radius=run.specimen.radius,
                                      cap_bottom=CAP_BOTTOM, cap_top=CAP_TOP, bottom_start=bottom,

@@ -113,7 +113,7 @@ def contact_overlap_volume(r1, r2, distance) -> np.ndarray:
     return _lens_volume(r1, r2, distance)
 
 
-def _strain_rate(position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+def strain_rate(position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """Best-fit symmetric velocity gradient [1/s], tension positive.
 
     model.md Formulas 5: alpha = (sum v~ (x) x~)(sum x~ (x) x~)^-1 with
@@ -224,7 +224,7 @@ def measure_sphere(center, sphere_radius: float, position, radius, velocity,
     coordination_number = float(contacts_per_ball[inside].sum() / ball_count) if ball_count else 0.0
 
     return SphereMeasurement(stress=stress,
-                             strain_rate=_strain_rate(position[inside], velocity[inside]),
+                             strain_rate=strain_rate(position[inside], velocity[inside]),
                              porosity=porosity,
                              coordination_number=coordination_number,
                              ball_count=ball_count)

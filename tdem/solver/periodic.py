@@ -18,9 +18,11 @@ rebuilds; between them a ball may stray by less than half the skin. Each slot
 holds its pair's image then (a code 0..26: (kx + 1) + 3 (ky + 1) + 9 (kz + 1),
 the image x_q + kx Lx + ky Ly + kz s nearest to x_i), fixed until the next
 rebuild, while s itself moves on. Contact history is carried by pair key, so a
-pair that changes image keeps its springs. ``unwrap`` keeps, per ball, what
-wrapping took off its position (its unwrapped position is x + unwrap), for
-displacement profiles across the boundaries.
+pair that changes image keeps its springs. ``unwrap`` counts, per ball, the
+cell edges wrapping took off its position (nx, ny, nz): its unwrapped position
+is x + nx Lx + ny Ly + nz s with the cell's s now (a ball that crossed the top
+is seen from the cell it left as an image that moves on with that cell's top),
+for displacements across the boundaries.
 
 The rebuild trigger adds to the balls' largest displacement half the cell
 edge's change since the rebuild: a pair across the top moves apart by its
@@ -96,8 +98,8 @@ def advance_cell(cell: ti.template(), control: ti.template(), dt: ti.f64):
 
 @ti.kernel
 def wrap_balls(pv: V2, unwrap: V1, cell: F1, ball_count: ti.i32):
-    """Every ball back into [0, Lx) x [0, Ly) x [0, sz); what it loses goes to unwrap. The third
-    edge now becomes the rebuild trigger's reference."""
+    """Every ball back into [0, Lx) x [0, Ly) x [0, sz); the edges it loses are counted in unwrap.
+    The third edge now becomes the rebuild trigger's reference."""
     for i in range(ball_count):
         x = pv[X, i]
         kz = ti.floor(x[2] / cell[SZ])
@@ -108,7 +110,7 @@ def wrap_balls(pv: V2, unwrap: V1, cell: F1, ball_count: ti.i32):
         side = vec3(kx * cell[LX], ky * cell[LY], 0.0)
         x -= side
         pv[X, i] = x
-        unwrap[i] += shift + side
+        unwrap[i] += vec3(kx, ky, kz)
     ti.loop_config(serialize=True)
     for _ in range(1):
         for k in ti.static(range(3)):
@@ -116,7 +118,7 @@ def wrap_balls(pv: V2, unwrap: V1, cell: F1, ball_count: ti.i32):
 
 
 class PeriodicCell:
-    """The cell's device state: ``cell`` (CELL_VALUES,) f64 and ``unwrap`` (B,) vec3 [m] (module
+    """The cell's device state: ``cell`` (CELL_VALUES,) f64 and ``unwrap`` (B,) vec3 edge counts (module
     docstring). A model without a cell keeps one-entry arrays (the step kernel's signature is the
     same for all) and no views."""
 
@@ -145,6 +147,14 @@ class PeriodicCell:
     def edge_drift(self) -> float:
         """|s - s at the last rebuild| [m] (six element reads)."""
         return float(np.linalg.norm([read(self.cell, SX + k) - read(self.cell, REF_EDGE + k) for k in range(3)]))
+
+
+def unwrap_offsets(counts: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(B, 3) what to add to wrapped positions for unwrapped ones [m], from the edge counts (B, 3)
+    and the cell's edges (Lx, Ly, sx, sy, sz) now."""
+    nx, ny, nz = np.asarray(counts, np.float64).T
+    lx, ly, sx, sy, sz = edges
+    return np.column_stack([nx * lx + nz * sx, ny * ly + nz * sy, nz * sz])
 
 
 def image_shifts(codes: np.ndarray, edges: np.ndarray) -> np.ndarray:

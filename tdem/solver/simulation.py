@@ -356,6 +356,8 @@ class Simulation:
                    control_grip_shift=c.grip_shift.copy(), control_ring_drive=c.ring_drive.copy(),
                    control_gravity=np.array(c.gravity, np.float64),
                    control_rings_free=np.array([int(c.rings_free)], np.int64))
+        if self.model.periodic:
+            out["control_gradient"] = c.gradient
         return out
 
     def import_arrays(self, arrays: dict[str, np.ndarray]) -> None:
@@ -370,6 +372,8 @@ class Simulation:
         c.set_ring_drive(np.asarray(arrays.get("control_ring_drive", np.zeros_like(c.ring_drive))).reshape(-1, 3))
         c.gravity = tuple(float(g) for g in arrays["control_gravity"])
         c.rings_free = bool(arrays["control_rings_free"][0])
+        if self.model.periodic:
+            c.gradient = arrays["control_gradient"]
         self.restore(arrays)
 
 

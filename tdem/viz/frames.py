@@ -102,14 +102,19 @@ def frame_from_snapshot(h5, step: int) -> Frame:
     normal = _dataset(group, "contact_normal", (3,))
     normal_force = np.abs(np.einsum("ij,ij->i", force, normal))
     bin_deg, mean_force, density = rose_diagram(normal, normal_force)
+    ends = position[pairs[:, 1]]
+    height = float(attrs["cap_top_z"]) - float(np.asarray(attrs["cap_bottom_position"])[2])
+    if "cell_width" in attrs:  # a periodic cell: a partner may be an image across a boundary
+        ends = 2.0 * _dataset(group, "contact_point", (3,)) - position[pairs[:, 0]]
     return Frame(
         step=step, time=float(attrs["time"]), stage=_text(attrs["stage"]),
         position=position, radius=np.asarray(group["radius"][()], dtype=np.float64),
         displacement=displacement, velocity=velocity,
-        contact_segments=np.stack([position[pairs[:, 0]], position[pairs[:, 1]]], axis=1),
+        contact_segments=np.stack([position[pairs[:, 0]], ends], axis=1),
         contact_force=normal_force,
         ring_position=_dataset(group, "ring_position", (3,)),
-        ring_inner_radius=float(attrs["ring_inner_radius"]), ring_height=float(attrs["ring_height"]),
+        ring_inner_radius=float(attrs.get("ring_inner_radius", attrs["specimen_radius"])),
+        ring_height=float(attrs.get("ring_height", 0.1 * height)),
         cap_top_z=float(attrs["cap_top_z"]), cap_bottom_position=np.asarray(attrs["cap_bottom_position"]),
         specimen_radius=float(attrs["specimen_radius"]),
         scalars=_series_scalars(h5, step),
