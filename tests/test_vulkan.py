@@ -171,3 +171,39 @@ def test_a_shuffled_bed_is_moved_alike_on_vulkan(vulkan, tmp_path):
     assert np.array_equal(cpu["ids"], gpu["ids"])
     for name in ("position", "spin"):
         assert_close(cpu[name], gpu[name], name)
+
+
+# A sheared, shortening periodic cell of colliding balls on one arch (argv: arch, out).
+PERIODIC_WORKER = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from tdem.solver import runtime
+    runtime.init(sys.argv[1])
+    sys.path.insert(0, sys.argv[3])
+    from periodic_scenes import cell_sim, family, random_cloud
+    rng = np.random.default_rng(3)
+    sides = (6.5e-3, 6.5e-3, 6.5e-3)
+    position, radius = random_cloud(70, 0.5e-3, 0.9e-3, sides, rng, gap=1.0)
+    sim = cell_sim(position, rng.normal(0.0, 0.2, position.shape), sides, radius=radius, skin=1.0e-4,
+                   damping=0.7, params=family(emod=1.0e6, fric=0.5, rr_fric=0.2, dp_nratio=0.2, dp_sratio=0.2))
+    sim.control.gradient = (40.0, -20.0, -5.0)
+    sim.step(1500)
+    out = sim.export_arrays()
+    out["cell_sums"] = sim.cell_sums()[0]
+    out["rebuilds"] = np.array([sim.search.rebuild_count])
+    np.savez(sys.argv[2], **out)
+""")
+
+
+def test_a_periodic_cell_steps_alike_on_vulkan(vulkan, tmp_path):
+    """A periodic cell sheared both ways and shortening, its balls colliding and crossing the boundaries
+    (images, wraps, history carried by pair key, the cell's stress sums): the same on each arch."""
+    from pathlib import Path
+
+    results = worker_results(tmp_path, PERIODIC_WORKER, str(Path(__file__).resolve().parent))
+    cpu, gpu = results["cpu"], results["vulkan"]
+    assert int(cpu["rebuilds"][0]) > 3 and np.abs(cpu["ball_unwrap"]).max() >= 1.0  # balls were wrapped
+    for name in ("position", "velocity", "spin", "slots_shear", "slots_roll", "cell_edges", "cell_sums"):
+        assert_close(cpu[name], gpu[name], name)
+    for name in ("slots_partner", "slots_image", "slots_active", "ball_unwrap"):
+        assert np.array_equal(cpu[name], gpu[name]), name
