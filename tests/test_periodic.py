@@ -254,3 +254,23 @@ def test_the_affine_field_shears_a_contact_at_its_closed_form_rate():
     shear = sim.state.slots.shear.to_numpy()[0]
     assert abs(shear[0]) == pytest.approx(expected, rel=1e-3)
     assert abs(shear[1]) < 1e-9 * expected
+
+
+def test_compare_labels_a_periodic_cell_by_its_boundary():
+    """Beside a periodic cell the keys a cell has no use for (rings, caps, gravity, wall families) are the
+    boundary: the label names it, and the keys that still differ."""
+    from tdem.results.report import config_differences
+    from tdem.results.summary import RunData
+
+    def run(name, config):
+        return RunData(path=Path(name) / "results.h5", series={}, units={}, stage_names=[], stage_seconds=[],
+                       stage_steps=[], config=config, config_text="")
+
+    free = {"ring": {"motion": "free"}, "caps": {"kind": "glued"}, "simulation": {"gravity": [0.0, 0.0, -9.81]}}
+    driven = {"ring": {"motion": "driven"}, "caps": {"kind": "glued"}, "simulation": {"gravity": [0.0, 0.0, -9.81]}}
+    cell = {"specimen": {"kind": "periodic"}, "caps": {"kind": "flat"}, "simulation": {"gravity": [0.0, 0.0, 0.0]}}
+    runs = [run("a", free), run("b", driven), run("c", cell)]
+    assert config_differences(runs) == ["free rings", "driven rings", "periodic cell"]
+    seeded = {**cell, "simulation": {"gravity": [0.0, 0.0, 0.0], "seed": 2}}
+    assert config_differences([run("a", free), run("c", seeded)]) == ["free rings, simulation.seed=None",
+                                                                      "periodic cell, simulation.seed=2"]

@@ -21,6 +21,7 @@ DPI = 150
 SIZES = {  # [in]; at DPI 150 e.g. stress_strain.png is 1200 x 1050 px
     "stress_strain": (8.0, 7.0), "principal": (8.0, 5.0), "rotation": (8.0, 5.0), "roses": (12.0, 6.5),
     "profile": (7.0, 6.0), "slice": (10.0, 7.0), "path": (11.0, 5.0), "ring_forces": (8.0, 7.0),
+    "uniformity": (11.0, 5.0),
 }
 SLAB_HALF_WIDTH = 0.002  # [m] the paper's Fig. 11 slab, y = -2 to 2 mm
 PAPER_COLOR = "0.45"
@@ -428,11 +429,42 @@ def draw_compare(runs: list[RunData], labels: list[str], out: Path, reference=No
     ax.legend(fontsize=7)
     written.append(_save(fig, out, "rotation"))
 
+    written.append(_draw_uniformity(runs, curves, labels, out))
     rings = [ring_forces.curves(run.shear_config, curve) if curve is not None else None
              for run, curve in zip(runs, curves)]
     if any(r is not None for r in rings):
         written.append(_draw_ring_forces(curves, rings, labels, out))
     return written, notes
+
+
+def _draw_uniformity(runs, curves, labels, out: Path) -> Path:
+    """uniformity.png: each run's displacement profile at its last shear record, as the fraction of the
+    bottom's displacement relative to the top that each layer carries (1 - z / H for uniform shear),
+    and the uniformity measure (tdem.results.layers) against shear strain."""
+    fig = _figure("uniformity")
+    left, right = fig.subplots(1, 2)
+    for k, (run, curve, label) in enumerate(zip(runs, curves, labels)):
+        if curve is None or "layer_displacement" not in curve:
+            continue
+        color = f"C{k % 10}"
+        layers_u = curve["layer_displacement"][-1]  # (layers, 2): along and across the shear
+        imposed = curve["shear_strain"][-1] * curve["height"][-1]  # the bottom relative to the top
+        # The apparatus's top cap stays put; a periodic cell's bottom images do and its top ones move by -imposed.
+        periodic = (run.config.get("specimen") or {}).get("kind") == "periodic"
+        fraction = (layers_u[:, 0] + (imposed if periodic else 0.0)) / imposed if imposed else layers_u[:, 0] * np.nan
+        height = (np.arange(len(fraction)) + 0.5) / len(fraction)
+        left.plot(fraction, height, "-o", ms=3, color=color, label=f"{label} (gamma {_pct(curve['shear_strain'][-1]):.0f} %)")
+        right.plot(_pct(curve["shear_strain"]), curve["uniformity"], "-", color=color, label=label)
+    left.plot([1.0, 0.0], [0.0, 1.0], "--", color="k", lw=0.8, label="uniform shear")
+    left.set_xlabel("layer displacement / the bottom's relative to the top [-]")
+    left.set_ylabel("layer mid-height / H [-]")
+    right.set_xlabel("shear strain gamma [%]")
+    right.set_ylabel("uniformity: largest local shear strain / mean [-]")
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("uniformity of the shear, runs compared")
+    return _save(fig, out, "uniformity")
 
 
 def _draw_ring_forces(curves, rings, labels, out: Path) -> Path:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from tdem.results.summary import (DEFAULT_AT, PLATEAU_FRACTION, RunData, fmt_number, fmt_percent, fmt_plateau,
                                   json_safe, read_run, shear_curve, summarize, write_summary)
 # ----------------------------------------------------------------------------- the whole report
@@ -34,21 +36,33 @@ def report(run_dir: str | Path, *, at=DEFAULT_AT, out: str | Path | None = None)
 
 
 # Keys a run may lack because it was written before they existed, and the value it then ran with.
-ADDED_KEYS = {"ring.motion": "free"}
-# Keys labelled by a phrase rather than key=value: the lateral boundary is what a reader compares.
-KEY_LABELS = {"ring.motion": lambda value: f"{value} rings"}
+ADDED_KEYS = {"ring.motion": "free", "specimen.kind": "cylinder"}
+# The lateral boundary is what a reader compares: labelled by name (``free rings``, ``driven rings``,
+# ``periodic cell``) in place of the keys it stands for. A periodic cell has no rings, caps or gravity:
+# beside one, those keys are the boundary too.
+BOUNDARY = "boundary"
+CELL_KEYS = ("ring.", "caps.", "contact.ball_facet.", "contact.ball_pebble.", "simulation.gravity",
+             "specimen.ring_cover", "specimen.cell_width")
+
+
+def boundary_label(flat: dict) -> str:
+    return "periodic cell" if flat.get("specimen.kind") == "periodic" else f"{flat.get('ring.motion')} rings"
 
 
 def config_differences(runs: list[RunData]) -> list[str]:
     """A label per run naming the config values in which the runs differ (viz and output left out);
-    the ring motion by its name (``free rings``, ``driven rings``), first: the boundary compared."""
+    the lateral boundary by its name (boundary_label), first."""
     flat = [{**ADDED_KEYS, **_flatten(r.config)} for r in runs]
-    keys = sorted({k for f in flat for k in f}, key=lambda k: (k not in KEY_LABELS, k))
+    for f in flat:
+        f[BOUNDARY] = boundary_label(f)
+    periodic = any(f["specimen.kind"] == "periodic" for f in flat)
+    stands_for = ("ring.motion", "specimen.kind") + (CELL_KEYS if periodic else ())
+    keys = sorted({k for f in flat for k in f if not k.startswith(stands_for)}, key=lambda k: (k != BOUNDARY, k))
     differ = [k for k in keys if not k.startswith(("viz.", "output."))
               and len({json.dumps(f.get(k), sort_keys=True) for f in flat}) > 1]
     labels = []
     for run, f in zip(runs, flat):
-        parts = [KEY_LABELS[k](f.get(k)) if k in KEY_LABELS else f"{k}={_short(f.get(k))}" for k in differ[:3]]
+        parts = [f[k] if k == BOUNDARY else f"{k}={_short(f.get(k))}" for k in differ[:3]]
         if len(differ) > 3:
             parts.append(f"+{len(differ) - 3} more")
         labels.append(", ".join(parts) if parts else run.path.parent.name)
@@ -76,6 +90,21 @@ def _short(value) -> str:
     return str(value)
 
 
+def inside_numbers(run: RunData) -> dict:
+    """What the boundary does to the specimen, at the last shear record: the uniformity (tdem.results.layers)
+    and the stress ratio the measurement spheres read less the caps' (their mean tensor in the shear frame,
+    sigma'_xz / sigma'_zz; a periodic cell's one region is the cell, so zero there)."""
+    from tdem.results import analysis
+
+    curve = shear_curve(run)
+    if curve is None or len(curve["shear_strain"]) < 2:
+        return {"uniformity_end": None, "spheres_minus_caps_end": None}
+    tensor = analysis.to_shear_frame(np.asarray(curve["measure_stress"][-1]).mean(axis=0), run.shear_direction_rad)
+    spheres = float(tensor[0, 2] / tensor[2, 2])
+    return {"uniformity_end": float(curve["uniformity"][-1]),
+            "spheres_minus_caps_end": spheres - float(curve["stress_ratio"][-1])}
+
+
 def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT, reference=None) -> tuple[list[Path], list[str]]:
     """Overlaid curves of several runs in OUT (labelled by their config differences), compare.json/.md.
 
@@ -91,7 +120,8 @@ def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT, reference=None) -> 
     summaries = [summarize(r, at) for r in runs]
     written, notes = figures.draw_compare(runs, labels, out, reference=reference)
     rings = [ring_forces.summary(r.shear_config, shear_curve(r)) for r in runs]
-    table = [{"label": label, **s, **ring} for label, s, ring in zip(labels, summaries, rings)]
+    inside = [inside_numbers(r) for r in runs]
+    table = [{"label": label, **s, **ring, **more} for label, s, ring, more in zip(labels, summaries, rings, inside)]
     (out / "compare.json").write_text(json.dumps(json_safe(table), indent=2, allow_nan=False) + "\n")
     lines = ["# tdem report --compare", "", "| run | label | peak tau/sigma_v | at strain | contraction to dilation "
              f"| max contraction | eps_v within {100 * PLATEAU_FRACTION:g} % of it | ring push, shear start / end [N] "
@@ -102,6 +132,12 @@ def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT, reference=None) -> 
         lines.append(f"| {s['run']} | {label} | {fmt_number(s['peak_stress_ratio'])} | {fmt_percent(s['peak_strain'])} | "
                      f"{fmt_percent(s['dilation_onset_strain'])} | {fmt_percent(s['max_contraction'], 2)} | "
                      f"{fmt_plateau(s['contraction_plateau'])} | {push} | {fmt_number(ring['ring_force_along_end'])} |")
+    lines += ["", "| label | psi at 15 % [deg] | xi at 15 % [deg] | uniformity, end of shear | "
+              "measurement spheres' tau/sigma_v - the caps', end of shear |", "|---|---|---|---|---|"]
+    for label, s, more in zip(labels, summaries, inside):
+        at15 = next((row for row in s["at"] if abs(row["shear_strain"] - 0.15) < 1e-9), {})
+        lines.append(f"| {label} | {fmt_number(at15.get('psi_deg'), '.1f')} | {fmt_number(at15.get('xi_deg'), '.1f')} | "
+                     f"{fmt_number(more['uniformity_end'], '.2f')} | {fmt_number(more['spheres_minus_caps_end'], '.3f')} |")
     if reference is not None:  # what was drawn under the runs, recorded beside them
         label, curves = reference
         gamma = curves["shear_strain"]
