@@ -6,6 +6,12 @@ packing.npz; tdem starts from those arrays, LIGGGHTS 3.8 from the same numbers w
 [0, L] x [0, L] x [0, H]: planes in tdem, two-triangle STL meshes in LIGGGHTS (a mesh wall reports
 its force through fix mesh/surface/stress and its contacts through compute wall/gran/local).
 
+The shear glues the packing's top layer to the lid (``glued_mask``): in tdem those balls become cap
+grips of the lid (tdem.solver.boundaries.CapGrips: kinematic spheres at a fixed offset from the
+lid's point, met with the ball_facet family, mass GRIP_MASS), in LIGGGHTS atoms of their own types
+that ``fix move`` carries at the lid's velocity, kept off the walls, gravity and one another, met
+with the same per-type-pair constants.
+
 Contact law on both sides: constant stiffness per contact type (tdem rrlinear's kn = pi E r_min^2 / L
 is constant for a pair of sizes: LIGGGHTS hooke/stiffness gets it per atom-type pair), ks = kn / kratio,
 Coulomb friction, rolling spring kr = ks Rbar^2 capped at mu_r Rbar F_n (LIGGGHTS epsd2: kt reff^2,
@@ -42,6 +48,8 @@ WALL_NAMES = ("xlo", "xhi", "ylo", "yhi", "floor", "lid")
 WALL_NORMALS = np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)], float)
 LID, FLOOR = 5, 4
 PRESTRESS = 2.0e3  # lid stress the generation's servo aims at [Pa]
+GLUE_DEPTH = 2.0  # the shear glues to the lid each ball whose centre lies within this x the largest radius of it
+GRIP_MASS = 1.0e20  # a glued ball's mass [kg], tdem's (tdem.solver.model.GRIP_MASS): m1 m2 / (m1 + m2) is the ball's
 DECKS = os.path.join(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -125,9 +133,18 @@ steps = 1
 """ + facets
 
 
+def glued_mask(packing: Packing) -> np.ndarray:
+    """(N,) bool: the balls the shear glues to the lid, those whose centre lies within GLUE_DEPTH x the
+    largest radius below it (one layer)."""
+    return packing.position[:, 2] > packing.height - GLUE_DEPTH * max(packing.sizes)
+
+
 def tdem_simulation(packing: Packing, *, velocity=None, spin=None, local_damping: float = 0.0,
-                    walls: np.ndarray | None = None, gravity: float = GRAVITY):
-    """A tdem Simulation of the packing in its box (balls kept in the given order: ids = indices)."""
+                    walls: np.ndarray | None = None, gravity: float = GRAVITY, glued: np.ndarray | None = None):
+    """A tdem Simulation of the packing in its box (balls kept in the given order: ids = indices).
+
+    ``glued`` (N,) bool: those balls become grips of the lid (tdem.apparatus.grips.GripGeometry, at
+    their offset from the lid's point); the other balls keep their order, ids 0 .. N - G - 1."""
     from tdem import config
     from tdem.solver.model import build_model
     from tdem.solver.simulation import make_simulation
@@ -137,10 +154,29 @@ def tdem_simulation(packing: Packing, *, velocity=None, spin=None, local_damping
     cfg = config.build(config.Config, tomllib.loads(config_text(local_damping, walls)), "", problems)
     assert not problems, problems
     n = len(packing.radius)
-    model = build_model(cfg, packing.radius, np.full(n, DENSITY))
     zeros = np.zeros((n, 3))
-    return make_simulation(model, packing.position, zeros if velocity is None else velocity,
-                           zeros if spin is None else spin, walls, np.zeros((6, 3)), gravity=(0.0, 0.0, -gravity))
+    velocity = zeros if velocity is None else velocity
+    spin = zeros if spin is None else spin
+    if glued is None or not glued.any():
+        model = build_model(cfg, packing.radius, np.full(n, DENSITY))
+        return make_simulation(model, packing.position, velocity, spin, walls, np.zeros((6, 3)),
+                               gravity=(0.0, 0.0, -gravity))
+    from tdem.apparatus.grips import GripGeometry
+    from tdem.solver.model import GRIP_MASS as TDEM_GRIP_MASS
+
+    assert TDEM_GRIP_MASS == GRIP_MASS, "the LIGGGHTS data file writes GRIP_MASS for tdem's"
+    free = ~glued
+    thickness = np.zeros(len(walls))
+    thickness[LID] = float(np.max(packing.height - packing.position[glued, 2] + packing.radius[glued]))
+    grips = GripGeometry(offset=packing.position[glued] - walls[LID], radius=packing.radius[glued],
+                         cap=np.full(int(glued.sum()), LID, np.int32), kind="glued", thickness=thickness)
+    model = build_model(cfg, packing.radius[free], np.full(int(free.sum()), DENSITY), grips=grips)
+    position = np.concatenate([packing.position[free], packing.position[glued]])
+    motion = np.zeros_like(position)
+    motion[: int(free.sum())] = velocity[free]
+    turn = np.zeros_like(position)
+    turn[: int(free.sum())] = spin[free]
+    return make_simulation(model, position, motion, turn, walls, np.zeros((6, 3)), gravity=(0.0, 0.0, -gravity))
 
 
 def generate(n: int, seed: int, mix: bool) -> Packing:
@@ -209,29 +245,56 @@ def _matrix(values) -> str:
     return " ".join(repr(float(v)) for v in np.asarray(values, float).ravel())
 
 
-def write_materials(packing: Packing, path: str) -> None:
+def atom_types(packing: Packing, glued: bool) -> tuple[int, int]:
+    """(number of atom types, the walls' type): the sizes 1 .. S, with ``glued`` the glued balls'
+    S + 1 .. 2 S (one per size), the walls' last."""
+    s = len(packing.sizes)
+    t = 2 * s + 1 if glued else s + 1
+    return t, t
+
+
+def write_materials(packing: Packing, path: str, glued: bool = False) -> None:
     """fix property/global lines: per atom-type pair kn, kt, gamman (per unit meff), friction,
-    rolling friction; the last type is the walls'."""
+    rolling friction; the last type is the walls'. With ``glued``, a ball meets a glued ball as tdem
+    meets a cap grip: the ball_facet family's constants with the ball-ball geometry (kn = pi E_bf
+    r_min^2 / (r1 + r2)) and the ball's mass as meff; a glued ball meets a wall with no stiffness and
+    no dashpot (tdem's planes meet balls only, and a mesh wall in LIGGGHTS 3.8 meets every atom:
+    fix neighlist/mesh keeps the group it was made with, all). Then the groups: ``mobile`` (the
+    balls the integrator and gravity act on) and, with ``glued``, ``glued``, whose pairs among
+    themselves are excluded."""
     sizes = packing.sizes
-    t = len(sizes) + 1
-    kn = np.zeros((t, t))
-    meff = np.zeros((t, t))
+    s = len(sizes)
+    t, wall = atom_types(packing, glued)
+    kn = np.ones((t, t))
+    meff = np.ones((t, t))
     fric = np.zeros((t, t))
     rr = np.zeros((t, t))
+
+    def size_of(a: int) -> int | None:  # 0-based type -> size index, None for the walls
+        return None if a == wall - 1 else a % s
+
     for a in range(t):
         for b in range(t):
-            if a < t - 1 and b < t - 1:
-                kn[a, b] = kn_ball_ball(sizes[a], sizes[b])
-                ma, mb = mass_of(sizes[a]), mass_of(sizes[b])
+            sa, sb = size_of(a), size_of(b)
+            ball_a, ball_b = a < s, b < s
+            if ball_a and ball_b:
+                kn[a, b] = kn_ball_ball(sizes[sa], sizes[sb])
+                ma, mb = mass_of(sizes[sa]), mass_of(sizes[sb])
                 meff[a, b] = ma * mb / (ma + mb)
                 fric[a, b], rr[a, b] = FRIC_BB, RR_BB
-            elif a < t - 1 or b < t - 1:
-                r = sizes[min(a, b)]
+            elif ball_a != ball_b and sa is not None and sb is not None:  # a ball and a glued ball
+                r1, r2 = sizes[sa], sizes[sb]
+                kn[a, b] = math.pi * EMOD_BF * min(r1, r2) ** 2 / (r1 + r2)
+                meff[a, b] = mass_of(sizes[sa] if ball_a else sizes[sb])
+                fric[a, b], rr[a, b] = FRIC_BF, RR_BF
+            elif ball_a or ball_b:  # a ball and a wall
+                r = sizes[sa if ball_a else sb]
                 kn[a, b] = kn_ball_facet(r)
                 meff[a, b] = mass_of(r)
                 fric[a, b], rr[a, b] = FRIC_BF, RR_BF
-            else:  # wall-wall: never used
-                kn[a, b], meff[a, b], fric[a, b], rr[a, b] = 1.0, 1.0, 0.0, 0.0
+            elif (sa is None) != (sb is None):  # a glued ball and a wall: no force at all (kn = kt = gamman = 0)
+                kn[a, b] = 0.0  # LIGGGHTS 3.8's mesh walls meet every atom whatever fix wall/gran's group says
+            # else glued-glued (excluded below) and wall-wall: never met
     gamman = 2.0 * DAMP_N * np.sqrt(kn / meff)
     lines = [
         f"fix m1 all property/global youngsModulus peratomtype {' '.join(['1e7'] * t)}",
@@ -242,25 +305,38 @@ def write_materials(packing: Packing, path: str) -> None:
         f"fix m6 all property/global gammat peratomtypepair {t} {_matrix(np.zeros((t, t)))}",
         f"fix m7 all property/global coefficientFriction peratomtypepair {t} {_matrix(fric)}",
         f"fix m8 all property/global coefficientRollingFriction peratomtypepair {t} {_matrix(rr)}",
-        f"variable walltype equal {t}",
+        f"variable walltype equal {wall}",
+        f"group mobile type {' '.join(str(a + 1) for a in range(s))}",
     ]
+    if glued:
+        lines += [f"group glued type {' '.join(str(s + a + 1) for a in range(s))}",
+                  "neigh_modify exclude group glued glued"]
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
 
 
-def write_data(packing: Packing, path: str, velocity=None, spin=None, top: float | None = None) -> None:
-    """A read_data file of the packing (atom_style granular: id type diameter density x y z)."""
+def write_data(packing: Packing, path: str, velocity=None, spin=None, top: float | None = None,
+               glued: np.ndarray | None = None, reach: float = 0.0) -> None:
+    """A read_data file of the packing (atom_style granular: id type diameter density x y z). A glued
+    ball gets its size's glued type and the density that makes its mass GRIP_MASS; ``reach`` widens
+    the box in x (room for the glued balls to travel)."""
     n = len(packing.radius)
     L = packing.side
     top = packing.height * 1.5 if top is None else top
     pad = 0.1 * L
+    types, _ = atom_types(packing, glued is not None)
     out = ["LIGGGHTS data file written by tools/liggghts_validate.py", "", f"{n} atoms",
-           f"{len(packing.sizes) + 1} atom types", "",
-           f"{-pad:.17g} {L + pad:.17g} xlo xhi", f"{-pad:.17g} {L + pad:.17g} ylo yhi", f"{-pad:.17g} {top + pad:.17g} zlo zhi", "",
+           f"{types} atom types", "",
+           f"{-pad - reach:.17g} {L + pad + reach:.17g} xlo xhi", f"{-pad:.17g} {L + pad:.17g} ylo yhi",
+           f"{-pad:.17g} {top + pad:.17g} zlo zhi", "",
            "Atoms", ""]
     for i in range(n):
         x, y, z = packing.position[i]
-        out.append(f"{i + 1} {packing.kind[i] + 1} {2.0 * packing.radius[i]:.17g} {DENSITY!r} {x:.17g} {y:.17g} {z:.17g}")
+        kind, density = packing.kind[i] + 1, DENSITY
+        if glued is not None and glued[i]:
+            kind += len(packing.sizes)
+            density = GRIP_MASS / (4.0 / 3.0 * math.pi * float(packing.radius[i]) ** 3)
+        out.append(f"{i + 1} {kind} {2.0 * packing.radius[i]:.17g} {density:.17g} {x:.17g} {y:.17g} {z:.17g}")
     if velocity is not None or spin is not None:
         v = np.zeros((n, 3)) if velocity is None else velocity
         w = np.zeros((n, 3)) if spin is None else spin
@@ -309,6 +385,8 @@ def run_liggghts(deck: str, folder: str, variables: dict, procs: int = 1, log=No
     cmd = [exe, "-in", deck, "-echo", "none", "-log", "log.liggghts"]
     for key, value in variables.items():
         cmd += ["-var", key, str(value)]
+    if shutil.which("stdbuf"):  # LIGGGHTS' error message is in its buffered screen output, which MPI_Abort drops
+        cmd = ["stdbuf", "-o0", "-e0"] + cmd
     if procs > 1:
         cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-np", str(procs)] + cmd
     proc = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
