@@ -6,9 +6,14 @@ Three comparisons of increasing reach (docs/explanation/validation.md, "Against 
   ball-ball contact's force and torque and every ball-wall force after one step, per contact;
 - compression: oedometric loading by the lid to a strain and unloading, per seed in both codes:
   lid stress, lateral wall stress and coordination number against strain;
-- shear: the lid compresses to a strain, then moves sideways at that constant height: stress
-  ratio tau / sigma on the lid and vertical stress against shear displacement, the mean of each
-  code over the seeds against their spread.
+- shear: the packing's top layer is glued to the lid (a rough lid: the packing is sheared, not the
+  lid's contact); a servo holds the lid's vertical stress at SHEAR_TARGET, at rest and then while
+  the lid moves sideways by SHEAR_DISPLACEMENT. The servo is one law on both sides, updated every
+  step: v_z = G (e + sum(e dt) / T_i), clipped to +-v_max, e = sigma - target (servo_velocity here,
+  variables in tools/liggghts/shear.in). Stress ratio tau / sigma on the lid and volumetric strain
+  (lid height change / height at the shear's start) against the lid's displacement, the mean of
+  each code over the seeds against their spread; the servo's hold of sigma; the profile of the
+  balls' displacement over the height.
 
     python tools/liggghts_validate.py [--n N] [--seed S] [--seeds K] [--mix]
         [--case one-step|compression|shear|all] [--out DIR] [--procs P] [--reuse]
@@ -37,8 +42,17 @@ COMPRESSION_TOL = 0.05  # per seed, |d sigma| / peak sigma over the whole loadin
 COORDINATION_TOL = 0.03  # per seed, |dZ| / Z at the peak
 STRAIN = 0.01  # compression strain of the lid [-]
 LOAD_STEPS = 20000  # steps of loading (and as many of unloading)
-SHEAR_DISPLACEMENT = 1.0e-3  # lid travel in x [m] (half a mean diameter)
-SHEAR_STEPS = 20000
+# The shear (docs, "Against LIGGGHTS": the servo's law and why these numbers)
+SHEAR_TARGET = 2.0e4  # vertical stress the lid's servo holds [Pa]
+SERVO_GAIN = 1.0e-5  # G: lid z velocity per Pa of stress error [m/(s Pa)]
+SERVO_TI = 0.002  # T_i: the integral action's time [s]
+SERVO_VMAX = 0.02  # the servo's speed limit [m/s]
+CONSOLIDATION_STEPS = 10000  # at rest under the servo before the shear
+SHEAR_DISPLACEMENT = 3.0e-3  # lid travel in x [m] (1.5 mean diameters)
+SHEAR_STEPS = 60000  # 25 mm/s
+SHEAR_TOL = 1.0  # the codes' gap in a shear curve over the record, in units of the larger code's spread over seeds
+SERVO_HOLD = 0.02  # |sigma - target| / target the servo must keep in the shear, in both codes
+PROFILE_BINS = 11  # height bins of the displacement profile (about a mean diameter each)
 EVERY = 200  # steps between records
 REUSE = False  # --reuse: take each run's stored records.npz instead of running it again
 ROLLING_IN_DUMP = 2.0  # rolling increments in a torque LIGGGHTS dumps (see one_step)
@@ -286,26 +300,105 @@ def compression(packing: Packing, folder: str, procs: int) -> dict:
     return {"tdem": tdem, "liggghts": ligg, "seconds": (t2 - t1, t1 - t0)}
 
 
+def servo_velocity(error: float, integral: float) -> float:
+    """The lid's z velocity [m/s] from the stress error e = sigma - target [Pa] and its sum of e dt over
+    the shear's steps [Pa s]: u = G (e + I / T_i), clipped to +-SERVO_VMAX (written as shear.in
+    writes it, so that both codes round alike). Positive e lifts the lid."""
+    u = SERVO_GAIN * (error + integral / SERVO_TI)
+    return u - (u - SERVO_VMAX) * (u > SERVO_VMAX) - (u + SERVO_VMAX) * (u < -SERVO_VMAX)
+
+
+def shear_speed() -> float:
+    return SHEAR_DISPLACEMENT / (SHEAR_STEPS * DT)
+
+
+def tdem_shear_record(packing: Packing, glued: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """tdem through the consolidation and the shear with the servo of servo_velocity updated every step
+    on the host. Rows of (step, lid height, lid x shift, lid fx, lid fz, floor fz, mean lateral normal
+    force, contacts x 2) every EVERY steps, the lid's force including its glued balls'; and the free
+    balls' positions (ids in the packing's order without the glued ones) at the shear's start and end."""
+    sim = problem.tdem_simulation(packing, glued=glued)
+    area = packing.side**2
+    free = int((~glued).sum())
+    x0 = sim.facet_point(LID)
+    vshear = shear_speed()
+    rows, integral, start = [], 0.0, None
+    for step in range(1, CONSOLIDATION_STEPS + SHEAR_STEPS + 1):
+        sim.step(1)
+        load = sim.facet_loads()
+        error = load[LID][2] / area - SHEAR_TARGET
+        if step > CONSOLIDATION_STEPS:
+            integral += error * DT
+        sim.control.set_facet_velocity(LID, np.array([vshear if step >= CONSOLIDATION_STEPS else 0.0, 0.0,
+                                                      servo_velocity(error, integral)]))
+        if step % EVERY == 0:
+            lid = sim.facet_point(LID)
+            lateral = np.mean([abs(load[w].dot(problem.WALL_NORMALS[w])) for w in range(4)])
+            rows.append((step, lid[2], lid[0] - x0[0], load[LID][0], load[LID][2], load[4][2], lateral,
+                         2 * sim.contact_count()))
+        if step == CONSOLIDATION_STEPS:
+            start = sim.state.position.to_numpy()[:free].copy()
+    end = sim.state.position.to_numpy()[:free].copy()
+    return np.array(rows), np.stack([start, end])
+
+
+def read_dump_positions(path: str) -> dict[int, np.ndarray]:
+    """{timestep: (N, 3) positions by id} of a LIGGGHTS custom dump of id x y z."""
+    frames, lines, i = {}, open(path).read().splitlines(), 0
+    while i < len(lines):
+        if lines[i].startswith("ITEM: TIMESTEP"):
+            step = int(lines[i + 1])
+            count = int(lines[i + 3])
+            rows = np.array([list(map(float, line.split())) for line in lines[i + 9: i + 9 + count]])
+            frames[step] = rows[np.argsort(rows[:, 0]), 1:4]
+            i += 9 + count
+        else:
+            i += 1
+    return frames
+
+
+def liggghts_shear_record(packing: Packing, folder: str, procs: int) -> tuple[np.ndarray, np.ndarray]:
+    """The same rows and positions from LIGGGHTS (tools/liggghts/shear.in): the lid's position is its
+    glued balls' mean position, which fix move carries at the lid's velocity."""
+    total = CONSOLIDATION_STEPS + SHEAR_STEPS
+    assert total % CONSOLIDATION_STEPS == 0, "positions are dumped every CONSOLIDATION_STEPS steps"
+    problem.run_liggghts("shear.in", folder, {
+        "dt": DT, "skin": skin_of(packing), "area": packing.side**2, "target": SHEAR_TARGET, "gain": SERVO_GAIN,
+        "ti": SERVO_TI, "vmax": SERVO_VMAX, "ncons": CONSOLIDATION_STEPS, "vshear": shear_speed(),
+        "nshear": SHEAR_STEPS, "every": EVERY, "dumpevery": CONSOLIDATION_STEPS}, procs)
+    data = np.loadtxt(os.path.join(folder, "record.txt"), comments="#")
+    data = data[(data[:, 0] > 0) & (data[:, 0] % EVERY == 0)]
+    glued = packing.position[problem.glued_mask(packing)]
+    z = packing.height + data[:, 10] - glued[:, 2].mean()
+    x = data[:, 9] - glued[:, 0].mean()
+    lateral = np.mean(np.abs(data[:, 4:8]), axis=1)
+    rows = np.stack([data[:, 0], z, x, data[:, 1], data[:, 2], data[:, 3], lateral, data[:, 8]], axis=1)
+    frames = read_dump_positions(os.path.join(folder, "positions.dump"))
+    return rows, np.stack([frames[CONSOLIDATION_STEPS], frames[total]])
+
+
 def shear(packing: Packing, folder: str, procs: int) -> dict:
-    speed, phases = compression_phases(packing)
-    vshear = SHEAR_DISPLACEMENT / (SHEAR_STEPS * DT)
-    phases = [phases[0], (np.array([vshear, 0, 0]), SHEAR_STEPS)]
     run = os.path.join(folder, "shear")
     os.makedirs(run, exist_ok=True)
     stored = os.path.join(run, "records.npz")
     if REUSE and os.path.exists(stored):
         d = np.load(stored)
-        return {"tdem": d["tdem"], "liggghts": d["liggghts"], "seconds": (0.0, 0.0)}
-    prepare_liggghts(packing, run, lid_reach=2.0 * SHEAR_DISPLACEMENT)
+        return {"tdem": d["tdem"], "liggghts": d["liggghts"], "tdem_positions": d["tdem_positions"],
+                "liggghts_positions": d["liggghts_positions"], "seconds": (0.0, 0.0)}
+    glued = problem.glued_mask(packing)
+    top = packing.height * 1.2
+    reach = 2.0 * SHEAR_DISPLACEMENT
+    problem.write_data(packing, os.path.join(run, "data.lmp"), top=top, glued=glued, reach=reach)
+    problem.write_materials(packing, os.path.join(run, "materials.in"), glued=True)
+    problem.write_walls(packing, run, top, reach)
     t0 = time.perf_counter()
-    ligg = liggghts_record(packing, run, "shear.in", {"dt": DT, "skin": skin_of(packing), "speed": speed,
-                                                     "nload": LOAD_STEPS, "vshear": vshear, "nshear": SHEAR_STEPS,
-                                                     "every": EVERY}, phases, procs)
+    ligg, ligg_positions = liggghts_shear_record(packing, run, procs)
     t1 = time.perf_counter()
-    tdem = tdem_record(packing, phases)
+    tdem, tdem_positions = tdem_shear_record(packing, glued)
     t2 = time.perf_counter()
-    np.savez(os.path.join(run, "records.npz"), tdem=tdem, liggghts=ligg)
-    return {"tdem": tdem, "liggghts": ligg, "seconds": (t2 - t1, t1 - t0)}
+    np.savez(stored, tdem=tdem, liggghts=ligg, tdem_positions=tdem_positions, liggghts_positions=ligg_positions)
+    return {"tdem": tdem, "liggghts": ligg, "tdem_positions": tdem_positions, "liggghts_positions": ligg_positions,
+            "seconds": (t2 - t1, t1 - t0)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -421,48 +514,112 @@ def report_compression(packings: list[Packing], results: list[dict], out: str, l
     return verdicts
 
 
+def shear_columns(packing: Packing, rec: np.ndarray) -> dict:
+    """The shear's part of a record: lid displacement d [m], tau / sigma on the lid, sigma [Pa] and the
+    volumetric strain (h - h0) / h0 (dilation positive; h0 the lid height when the shear starts)."""
+    start = rec[rec[:, 0] == CONSOLIDATION_STEPS][0]
+    rows = rec[rec[:, 0] > CONSOLIDATION_STEPS]
+    return {"d": rows[:, 2], "ratio": -rows[:, 3] / rows[:, 4], "sigma": rows[:, 4] / packing.side**2,
+            "volumetric": (rows[:, 1] - start[1]) / start[1]}
+
+
+def displacement_profile(packing: Packing, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(height of each bin's middle / packing height, the bin's mean x displacement of the free balls over
+    the shear / the lid's) in PROFILE_BINS bins of the free balls' centre heights at the shear's start,
+    from the floor to the highest of them."""
+    start, end = positions
+    edges = np.linspace(0.0, start[:, 2].max() * (1 + 1e-12), PROFILE_BINS + 1)
+    which = np.clip(np.digitize(start[:, 2], edges) - 1, 0, PROFILE_BINS - 1)
+    shift = end[:, 0] - start[:, 0]
+    mean = np.array([shift[which == b].mean() if np.any(which == b) else np.nan for b in range(PROFILE_BINS)])
+    return 0.5 * (edges[:-1] + edges[1:]) / packing.height, mean / SHEAR_DISPLACEMENT
+
+
 def report_shear(packings: list[Packing], results: list[dict], out: str, label: str, first_seed: int = 1):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    curves = {"tdem": {"ratio": [], "sigma": []}, "liggghts": {"ratio": [], "sigma": []}}
-    shift = None
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.4))
+    codes = ("tdem", "liggghts")
+    names = {"tdem": "tdem", "liggghts": "LIGGGHTS"}
+    curves = {code: {"ratio": [], "volumetric": [], "sigma": [], "profile": []} for code in codes}
+    verdicts, hold_ok = [], True
+    d = None
     for s, (packing, res) in enumerate(zip(packings, results)):
+        line = []
         for code, style in (("tdem", "-"), ("liggghts", "--")):
-            c = stress_columns(packing, res[code])
-            shearing = c["shift"] > 0
-            d = c["shift"][shearing]
-            ratio = c["tau"][shearing] / np.maximum(c["sigma"][shearing], 1e-300)
-            curves[code]["ratio"].append(ratio)
-            curves[code]["sigma"].append(c["sigma"][shearing])
-            shift = d if shift is None or len(d) < len(shift) else shift
-            axes[0].plot(d * 1e3, ratio, style, color=f"C{s}", label=f"{code} seed {first_seed + s}")
-            axes[1].plot(d * 1e3, c["sigma"][shearing] / 1e3, style, color=f"C{s}")
-    verdicts = []
-    for key, name in (("ratio", "stress ratio"), ("sigma", "vertical stress")):
-        m = min(len(a) for code in curves for a in curves[code][key])
-        arr = {code: np.array([a[:m] for a in curves[code][key]]) for code in curves}
-        mean = {code: arr[code].mean(axis=0) for code in arr}
-        spread = {code: arr[code].std(axis=0, ddof=1) if len(arr[code]) > 1 else np.zeros(m) for code in arr}
+            c = shear_columns(packing, res[code])
+            d = c["d"] if d is None or len(c["d"]) < len(d) else d
+            for key in ("ratio", "volumetric", "sigma"):
+                curves[code][key].append(c[key])
+            height, profile = displacement_profile(packing, res[f"{code}_positions"])
+            curves[code]["profile"].append(profile)
+            k = int(np.argmax(c["ratio"]))
+            hold = float(np.sqrt(np.mean((c["sigma"] / SHEAR_TARGET - 1.0) ** 2)))
+            worst = float(np.abs(c["sigma"] / SHEAR_TARGET - 1.0).max())
+            hold_ok &= hold <= SERVO_HOLD
+            line.append(f"{names[code]} peak tau/sigma {c['ratio'][k]:.3f} at {c['d'][k] * 1e3:.2f} mm, "
+                        f"{c['ratio'][-1]:.3f} at the end, volumetric strain at the end {c['volumetric'][-1]:.2%}, "
+                        f"sigma off the target rms {hold:.2%} (at most {worst:.1%})")
+            color = f"C{s}"
+            axes[0].plot(c["d"] * 1e3, c["ratio"], style, color=color, lw=0.8,
+                         label=f"{names[code]} seed {first_seed + s}")
+            axes[1].plot(c["d"] * 1e3, c["volumetric"] * 100, style, color=color, lw=0.8)
+            axes[2].plot(c["d"] * 1e3, c["sigma"] / 1e3, style, color=color, lw=0.8)
+            axes[3].plot(profile, height, style, color=color, lw=0.8, marker=".")
+        t, lg = (shear_columns(packing, res[code]) for code in codes)
+        n = min(len(t["d"]), len(lg["d"]))
+        upto = int(np.argmax(t["ratio"])) + 1  # up to tdem's peak, before the trajectories part
+        line.append(f"up to the peak the codes differ by at most {np.abs(t['ratio'][:upto] - lg['ratio'][:upto]).max():.2g} "
+                    f"in tau/sigma, {np.abs(t['volumetric'][:upto] - lg['volumetric'][:upto]).max():.2g} in volumetric "
+                    f"strain; over the record {np.abs(t['ratio'][:n] - lg['ratio'][:n]).max():.2g}, "
+                    f"{np.abs(t['volumetric'][:n] - lg['volumetric'][:n]).max():.2g}")
+        sec = res["seconds"]
+        print(f"  seed {first_seed + s}: " + "; ".join(line) + f" (tdem {sec[0]:.0f} s, LIGGGHTS {sec[1]:.0f} s)")
+    m = len(d)
+    for key, name in (("ratio", "stress ratio"), ("volumetric", "volumetric strain")):
+        arr = {code: np.array([a[:m] for a in curves[code][key]]) for code in codes}
+        mean = {code: arr[code].mean(axis=0) for code in codes}
+        spread = {code: arr[code].std(axis=0, ddof=1) if len(arr[code]) > 1 else np.zeros(m) for code in codes}
         diff_rms = float(np.sqrt(np.mean((mean["tdem"] - mean["liggghts"]) ** 2)))
         spread_rms = float(np.sqrt(np.mean(np.maximum(spread["tdem"], spread["liggghts"]) ** 2)))
-        level = float(np.mean(np.abs(mean["tdem"])))
-        ok = diff_rms <= spread_rms
+        ok = diff_rms <= SHEAR_TOL * spread_rms
         verdicts.append((f"shear {label} {name}", ok))
-        print(f"shear {label} {name}: rms |mean tdem - mean LIGGGHTS| {diff_rms:.4g} ({diff_rms / level:.2%} of "
-              f"the mean level), rms spread over seeds {spread_rms:.4g} (tdem {np.sqrt(np.mean(spread['tdem']**2)):.4g}"
-              f", LIGGGHTS {np.sqrt(np.mean(spread['liggghts']**2)):.4g}); tolerance: the spread: "
+        peaks = {code: arr[code].max(axis=1) for code in codes}
+        print(f"shear {label} {name}: rms |mean tdem - mean LIGGGHTS| {diff_rms:.3g}, rms spread over seeds "
+              f"{spread_rms:.3g} (tdem {np.sqrt(np.mean(spread['tdem'] ** 2)):.3g}, LIGGGHTS "
+              f"{np.sqrt(np.mean(spread['liggghts'] ** 2)):.3g}); tolerance: {SHEAR_TOL:g} x the spread: "
               f"{'PASS' if ok else 'FAIL'}")
-        print(f"  at the end: tdem {mean['tdem'][-1]:.4g} +- {spread['tdem'][-1]:.3g}, LIGGGHTS "
-              f"{mean['liggghts'][-1]:.4g} +- {spread['liggghts'][-1]:.3g}")
+        sd = {code: arr[code][:, -1].std(ddof=1) if len(arr[code]) > 1 else 0.0 for code in codes}
+        psd = {code: peaks[code].std(ddof=1) if len(peaks[code]) > 1 else 0.0 for code in codes}
+        print(f"  peak: tdem {peaks['tdem'].mean():.4g} +- {psd['tdem']:.2g}, LIGGGHTS {peaks['liggghts'].mean():.4g} "
+              f"+- {psd['liggghts']:.2g}; at the end: tdem {mean['tdem'][-1]:.4g} +- {sd['tdem']:.2g}, LIGGGHTS "
+              f"{mean['liggghts'][-1]:.4g} +- {sd['liggghts']:.2g}")
+        scale = 100 if key == "volumetric" else 1
+        for code, style in (("tdem", "-"), ("liggghts", "--")):
+            axes[0 if key == "ratio" else 1].plot(d * 1e3, mean[code] * scale, style, color="k", lw=2,
+                                                 label=f"{names[code]} mean" if key == "ratio" else None)
+    verdicts.append((f"shear {label} servo", hold_ok))
+    print(f"shear {label} servo: every run's rms |sigma / target - 1| over the shear within {SERVO_HOLD:.0%}: "
+          f"{'PASS' if hold_ok else 'FAIL'}")
+    for code, style in (("tdem", "-"), ("liggghts", "--")):
+        profile = np.nanmean(np.array(curves[code]["profile"]), axis=0)
+        axes[3].plot(profile, height, style, color="k", lw=2, label=f"{names[code]} mean")
+        print(f"  {names[code]} displacement profile (x shift / lid's, by height from the floor up, mean over seeds): "
+              + " ".join(f"{v:.2f}" for v in profile))
     axes[0].set(xlabel="lid displacement [mm]", ylabel="tau / sigma on the lid", title="stress ratio")
-    axes[1].set(xlabel="lid displacement [mm]", ylabel="lid stress [kPa]", title="vertical stress (constant height)")
+    axes[1].set(xlabel="lid displacement [mm]", ylabel="(h - h0) / h0 [%]", title="volumetric strain (dilation +)")
+    axes[2].set(xlabel="lid displacement [mm]", ylabel="lid stress [kPa]",
+                title=f"vertical stress (servo target {SHEAR_TARGET / 1e3:g} kPa)")
+    axes[3].set(xlabel="ball x displacement / lid's", ylabel="height at the shear's start / H",
+                title="displacement profile (free balls)")
     axes[0].legend(fontsize=7)
+    axes[3].legend(fontsize=7)
     for ax in axes:
         ax.grid(alpha=0.3)
-    fig.suptitle(f"Shear by the lid at constant height, {label} (solid: tdem, dashed: LIGGGHTS)")
+    fig.suptitle(f"Shear by a lid with a glued layer under a constant vertical stress, {label} "
+                 "(solid: tdem, dashed: LIGGGHTS, thick: means over the seeds)")
     fig.tight_layout()
     fig.savefig(os.path.join(out, f"liggghts-shear{suffix(label)}.png"), dpi=110)
     plt.close(fig)
@@ -475,7 +632,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1, help="first seed")
     parser.add_argument("--seeds", type=int, default=3, help="seeds of the compression and shear cases")
     parser.add_argument("--mix", action="store_true", help="compression and shear on the two-size mix")
-    parser.add_argument("--case", default="all", choices=("one-step", "compression", "shear", "all"))
+    parser.add_argument("--case", default="all", choices=("one-step", "compression", "shear", "all"),
+                        help="one-step: every contact's force after one step from the same state; compression: "
+                             "oedometric loading by the lid and unloading; shear: the lid, its glued layer below "
+                             f"it, moves {SHEAR_DISPLACEMENT * 1e3:g} mm sideways under a servo holding "
+                             f"{SHEAR_TARGET / 1e3:g} kPa; all: the three (default)")
     parser.add_argument("--out", default="runs/liggghts-validation",
                         help="folder for runs and figures (runs/ is ignored by git)")
     parser.add_argument("--procs", type=int, default=1, help="LIGGGHTS MPI processes (mpirun -np)")
