@@ -444,7 +444,7 @@ def _draw_uniformity(runs, curves, labels, out: Path) -> Path:
     fig = _figure("uniformity")
     left, right = fig.subplots(1, 2)
     for k, (run, curve, label) in enumerate(zip(runs, curves, labels)):
-        if curve is None or "layer_displacement" not in curve:
+        if curve is None or "layer_displacement" not in curve or "uniformity" not in curve:
             continue
         color = f"C{k % 10}"
         layers_u = curve["layer_displacement"][-1]  # (layers, 2): along and across the shear
@@ -462,7 +462,8 @@ def _draw_uniformity(runs, curves, labels, out: Path) -> Path:
     right.set_ylabel("uniformity: largest local shear strain / mean [-]")
     for ax in (left, right):
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     fig.suptitle("uniformity of the shear, runs compared")
     return _save(fig, out, "uniformity")
 

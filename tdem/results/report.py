@@ -97,12 +97,15 @@ def inside_numbers(run: RunData) -> dict:
     from tdem.results import analysis
 
     curve = shear_curve(run)
+    out = {"uniformity_end": None, "spheres_minus_caps_end": None}
     if curve is None or len(curve["shear_strain"]) < 2:
-        return {"uniformity_end": None, "spheres_minus_caps_end": None}
-    tensor = analysis.to_shear_frame(np.asarray(curve["measure_stress"][-1]).mean(axis=0), run.shear_direction_rad)
-    spheres = float(tensor[0, 2] / tensor[2, 2])
-    return {"uniformity_end": float(curve["uniformity"][-1]),
-            "spheres_minus_caps_end": spheres - float(curve["stress_ratio"][-1])}
+        return out
+    if "uniformity" in curve:
+        out["uniformity_end"] = float(curve["uniformity"][-1])
+    if "measure_stress" in curve and "stress_ratio" in curve:
+        tensor = analysis.to_shear_frame(np.asarray(curve["measure_stress"][-1]).mean(axis=0), run.shear_direction_rad)
+        out["spheres_minus_caps_end"] = float(tensor[0, 2] / tensor[2, 2]) - float(curve["stress_ratio"][-1])
+    return out
 
 
 def compare(run_dirs, out_dir: str | Path, *, at=DEFAULT_AT, reference=None) -> tuple[list[Path], list[str]]:
