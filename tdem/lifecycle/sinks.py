@@ -362,20 +362,22 @@ def frame_from_record(run, recorder: Recorder):
 
     snap = recorder.snapshot
     start = run.stage_start_position
-    displacement = snap.position - start if start is not None and len(start) == len(snap.position) \
+    displacement = snap.unwrapped() - start if start is not None and len(start) == len(snap.position) \
         else np.zeros_like(snap.position)
     normal_force = np.abs(np.einsum("ij,ij->i", snap.contact_force, snap.contact_normal))
     rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=run.shear_direction)
     values = recorder.measurement.values if recorder.measurement else {}
     spec = run.specimen
-    ends = snap.position[snap.contact_j]
-    if spec.periodic:  # a partner may be an image across a boundary: draw to the mirror of the contact point
-        ends = 2.0 * snap.contact_point - snap.position[snap.contact_i]
+    position, starts, ends = snap.position, snap.position[snap.contact_i], snap.position[snap.contact_j]
+    if spec.periodic:  # a partner may be an image across a boundary; the cell is drawn centred on the z axis
+        ends = 2.0 * snap.contact_point - starts
+        centre = np.array([0.5 * spec.width, 0.5 * spec.width, 0.0])
+        position, starts, ends = position - centre, starts - centre, ends - centre
     rings = spec.rings
     return Frame(
         step=snap.step, time=snap.time, stage=run.stage_names[run.stage_index],
-        position=snap.position, radius=snap.radius, displacement=displacement, velocity=snap.velocity,
-        contact_segments=np.stack([snap.position[snap.contact_i], ends], axis=1),
+        position=position, radius=snap.radius, displacement=displacement, velocity=snap.velocity,
+        contact_segments=np.stack([starts, ends], axis=1), periodic=spec.periodic,
         contact_force=normal_force, ring_position=snap.ring_position,
         ring_inner_radius=rings.inner_radius if rings else spec.radius,
         ring_height=rings.height if rings else 0.1 * spec.mould_height,

@@ -77,6 +77,7 @@ class Frame:
     grip_position: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
     grip_radius: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
     failed: bool = False
+    periodic: bool = False  # a periodic cell's balls, centred on the z axis: no caps or rings to draw
 
     def __post_init__(self):
         # Frozen: normalise through object.__setattr__ so every sink can rely on dtype and shape.

@@ -104,13 +104,17 @@ def frame_from_snapshot(h5, step: int) -> Frame:
     bin_deg, mean_force, density = rose_diagram(normal, normal_force)
     ends = position[pairs[:, 1]]
     height = float(attrs["cap_top_z"]) - float(np.asarray(attrs["cap_bottom_position"])[2])
-    if "cell_width" in attrs:  # a periodic cell: a partner may be an image across a boundary
-        ends = 2.0 * _dataset(group, "contact_point", (3,)) - position[pairs[:, 0]]
+    starts = position[pairs[:, 0]]
+    periodic = "cell_width" in attrs
+    if periodic:  # a partner may be an image across a boundary; the cell is drawn centred on the z axis
+        ends = 2.0 * _dataset(group, "contact_point", (3,)) - starts
+        centre = np.array([0.5 * float(attrs["cell_width"])] * 2 + [0.0])
+        position, starts, ends = position - centre, starts - centre, ends - centre
     return Frame(
         step=step, time=float(attrs["time"]), stage=_text(attrs["stage"]),
         position=position, radius=np.asarray(group["radius"][()], dtype=np.float64),
         displacement=displacement, velocity=velocity,
-        contact_segments=np.stack([position[pairs[:, 0]], ends], axis=1),
+        contact_segments=np.stack([starts, ends], axis=1), periodic=periodic,
         contact_force=normal_force,
         ring_position=_dataset(group, "ring_position", (3,)),
         ring_inner_radius=float(attrs.get("ring_inner_radius", attrs["specimen_radius"])),

@@ -295,7 +295,10 @@ def _grip_colours(count: int) -> np.ndarray:
 
 def cap_solids(frame: Frame, *, cut: tuple[float, float, float, float] | None = None,
                alpha: float = CAP_ALPHA) -> list[CapSolid]:
-    """The frame's two cap plates (`tdem.viz.frame.cap_plates`) as translucent `CapSolid`s, optionally cut."""
+    """The frame's two cap plates (`tdem.viz.frame.cap_plates`) as translucent `CapSolid`s, optionally cut
+    (none for a periodic cell)."""
+    if frame.periodic:
+        return []
     return [CapSolid(center=tuple(float(v) for v in plate.center), radius=plate.radius, thickness=plate.thickness,
                      color=CAP_PLATE_COLOR, alpha=alpha, cut=cut) for plate in cap_plates(frame)]
 

@@ -319,11 +319,12 @@ class RerunLogger:
         if frame.ring_position.shape[0]:
             rec.log("/world/rings", rr.LineStrips3D(ring_outlines(frame).astype(np.float32),
                                                     radii=line_radius, colors=_RING_COLOR))
-        plates = cap_plates(frame)
-        rec.log("/world/caps", rr.Cylinders3D(
-            centers=np.array([p.center for p in plates], np.float32), radii=[p.radius for p in plates],
-            lengths=[p.thickness for p in plates], colors=_CAP_COLOR, fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
-            labels=["bottom cap", "top cap"]))
+        if not frame.periodic:
+            plates = cap_plates(frame)
+            rec.log("/world/caps", rr.Cylinders3D(
+                centers=np.array([p.center for p in plates], np.float32), radii=[p.radius for p in plates],
+                lengths=[p.thickness for p in plates], colors=_CAP_COLOR,
+                fill_mode=rr.components.FillMode.TransparentFillMajorWireframe, labels=["bottom cap", "top cap"]))
         if frame.grip_count:
             rec.log("/world/grips", rr.Points3D(frame.grip_position.astype(np.float32),
                                                 radii=frame.grip_radius.astype(np.float32), colors=_GRIP_COLOR))
