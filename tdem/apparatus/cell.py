@@ -29,7 +29,8 @@ import numpy as np
 
 from tdem.apparatus import placement
 from tdem.apparatus.specimen import ball_count_radii
-from tdem.config import Config, cell_width
+from tdem.config import Config
+from tdem.config.sizes import cell_width
 from tdem.solver.model import build_model, default_skin
 from tdem.solver.periodic import LX, LY, SX, SY, SZ
 from tdem.solver.simulation import Simulation, make_simulation

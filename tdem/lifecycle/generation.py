@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from tdem.lifecycle.stages import (Run, Servo, Stage, hold_planes_before_grips, max_overlap_ratio, preparation_params,
                                    seats_grips, specimen_porosity)
 from tdem.solver import laws
