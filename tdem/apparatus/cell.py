@@ -22,7 +22,6 @@ there only lets the packing come to rest.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,12 +110,3 @@ def build_cell(config: Config) -> tuple[Simulation, Cell]:
     return sim, Cell(width=width, area=width * width, mould_height=spec.mould_height, target_radius=target_radius,
                      initial_scale=scale)
 
-
-def cell_porosity(position: np.ndarray, radius: np.ndarray, contact_i: np.ndarray, contact_j: np.ndarray,
-                  distance: np.ndarray, volume: float) -> float:
-    """1 - solid volume / cell volume [-], each contact's overlap lens taken off the balls' volume."""
-    from tdem.results import measure
-
-    lens = measure.contact_overlap_volume(radius[contact_i], radius[contact_j], distance)
-    solid = 4.0 / 3.0 * math.pi * float(np.sum(radius**3)) - float(np.sum(lens))
-    return 1.0 - solid / volume

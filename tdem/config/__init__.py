@@ -8,7 +8,8 @@ Each field's ``metadata`` holds its checks: ``min``/``max`` (inclusive),
 ``gt``/``lt`` (exclusive), ``choices``, ``length`` for vectors, and ``doc``.
 This module holds the schema and the checks of the whole config; the generic
 building of tables and the TOML writer are tdem.config.tables, the grading
-tdem.config.grading, the generated reference tdem.config.reference.
+tdem.config.grading, the specimen's size checks tdem.config.sizes, the generated reference
+tdem.config.reference.
 """
 
 from __future__ import annotations
