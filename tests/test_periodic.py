@@ -274,3 +274,28 @@ def test_compare_labels_a_periodic_cell_by_its_boundary():
     seeded = {**cell, "simulation": {"gravity": [0.0, 0.0, 0.0], "seed": 2}}
     assert config_differences([run("a", free), run("c", seeded)]) == ["free rings, simulation.seed=None",
                                                                       "periodic cell, simulation.seed=2"]
+
+
+def test_moving_the_balls_in_memory_keeps_every_pair_across_the_boundaries():
+    """tdem.solver.reorder in a periodic cell: the balls in another memory order keep every contact,
+    across the boundaries too, with its history (negated where the pair's two balls swap roles)."""
+    rng = np.random.default_rng(6)
+    position, radius = random_cloud(250, 0.5e-3, 0.9e-3, (L, L, L), rng, gap=1.0)
+    sim = cell_sim(position, rng.normal(0.0, 0.2, position.shape), (L, L, L), radius=radius, skin=1.0e-4,
+                   params=family(emod=1.0e6, fric=0.5, rr_fric=0.2))
+    sim.control.gradient = GRADIENT
+    sim.step(1500)
+
+    def pairs():
+        owner, partner, slot = sim.state.live_pairs()
+        shear = sim.state.slots.shear.to_numpy()[slot]
+        return {(min(a, b), max(a, b)): s if a < b else -s for a, b, s in zip(owner, partner, shear)}
+
+    before = pairs()
+    images = sim.state.slots.image.to_numpy()[: sim.state.slots.used()]
+    assert len(before) > 15 and np.count_nonzero(images[sim.state.slots.live()] != 13) > 2
+    assert sim.reorder(rng.permutation(250))
+    after = pairs()
+    assert after.keys() == before.keys()
+    for key in before:
+        assert np.array_equal(after[key], before[key]), key

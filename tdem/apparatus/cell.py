@@ -100,7 +100,6 @@ def build_cell(config: Config) -> tuple[Simulation, Cell]:
     model = build_model(config, target_radius * scale, np.full(len(target_radius), spec.density),
                         facet_names=(), facet_normal=np.zeros((0, 3)), cell=(width, width, spec.mould_height))
     model.skin = config.neighbors.skin or default_skin(target_radius)  # from the final radii
-    model.reorder = False  # tdem.solver.periodic: wrapped balls are not moved into cell order
     cutoff = 2.0 * float(target_radius.max()) + model.skin
     if min(width, spec.mould_height) < 3.0 * cutoff:
         raise ValueError(f"the periodic cell ({width * 1e3:.3g} mm wide, {spec.mould_height * 1e3:.3g} mm high) needs "

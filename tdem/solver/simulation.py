@@ -150,17 +150,16 @@ class Simulation:
         """Rebuild the neighbour list now, carrying contact history across; first move the balls into
         cell order if their order has decayed (tdem.solver.reorder; not with neighbors.reorder = false)."""
         s, m = self.state, self.model
-        if m.periodic:  # wrapped into the cell first; not reordered (tdem.solver.periodic)
+        if m.periodic:  # balls wrapped into the cell first (tdem.solver.periodic)
             periodic.wrap_balls(s.pv, s.cell.unwrap, s.cell.cell, m.ball_count)
-            s.slots, s.reverse = self.search.rebuild_cell(s.pv, s.ps, s.cell.cell, s.cell.edges(), s.slots,
-                                                          s.reverse)
-            integrate.copy_positions(s.pv, m.particle_count)
-            s.needs_rebuild = False
-            return
         layout = self.search.layout(s.pv)  # moving the balls leaves it as it is
         if m.reorder and self.reorderer.decayed(s.pv, s.slots, m.ball_count, layout):
             self.reorderer.apply(s, layout)
-        s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse, layout)
+        if m.periodic:
+            s.slots, s.reverse = self.search.rebuild_cell(s.pv, s.ps, s.cell.cell, s.cell.edges(), s.slots,
+                                                          s.reverse)
+        else:
+            s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse, layout)
         integrate.copy_positions(s.pv, m.particle_count)
         planes = s.planes
         boundaries.mark_near_planes(s.pv, s.ps, planes.fg, planes.fa, planes.near, m.ball_count, m.facet_count,
