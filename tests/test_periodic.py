@@ -197,8 +197,9 @@ def test_a_periodic_config_refuses_what_a_cell_cannot_have():
 
 def test_a_small_cell_sheared_end_to_end(tmp_path):
     """The quick cell generated, consolidated to 200 kPa and sheared 4 % drained: the servo holds sigma_zz,
-    the shear strain is the cell's offset over its height, and the series' stress is the Love-Weber
-    average recomputed here from the snapshot's contacts (branches rebuilt from the contact points)."""
+    the shear strain is the cell's offset over its height, the layers' porosities average to the cell's,
+    and the series' stress is the Love-Weber average recomputed here from the snapshot's contacts
+    (branches rebuilt from the contact points)."""
     import h5py
 
     from tdem.cli import main
@@ -224,6 +225,9 @@ def test_a_small_cell_sheared_end_to_end(tmp_path):
         gamma = float(attrs["cap_bottom_position"][0]) / height  # the bottom images moved +x: (-sx, -sy, 0)
         assert series["shear_strain"][row] == pytest.approx(gamma, rel=1e-12)
         assert gamma >= 0.04
+        # Ten slabs of equal height, each ball and contact seen with its images above and below: their
+        # mean porosity is the cell's (a slab would miss what straddles the top and bottom otherwise).
+        assert np.mean(series["layer_porosity"][row]) == pytest.approx(series["porosity"][row], rel=1e-9)
         x, r = snap["position"][()], snap["radius"][()]
         pairs, force, point = snap["contact_pairs"][()], snap["contact_force"][()], snap["contact_point"][()]
         i, j = pairs[:, 0], pairs[:, 1]

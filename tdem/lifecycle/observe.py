@@ -289,8 +289,13 @@ def measure_cell(snap: Snapshot, previous: Snapshot | None, *, area: float, bott
     distance = snap.radius[snap.contact_j] - snap.radius[snap.contact_i] + 2.0 * arm
     lens = measure.contact_overlap_volume(snap.radius[snap.contact_i], snap.radius[snap.contact_j], distance)
     solid = 4.0 / 3.0 * np.pi * float(np.sum(snap.radius**3)) - float(np.sum(lens))
-    layer_porosity = layers.layer_porosity(snap.position, snap.radius, 0.0, height, area,
-                                           contact_point=snap.contact_point, contact_overlap_volume=lens)
+    # The slabs see each ball and contact with its images above and below (the part past the top is
+    # inside the bottom slab).
+    lift = np.array([0.0, 0.0, height])
+    layer_porosity = layers.layer_porosity(
+        np.vstack([snap.position - lift, snap.position, snap.position + lift]), np.tile(snap.radius, 3), 0.0, height,
+        area, contact_point=np.vstack([snap.contact_point - lift, snap.contact_point, snap.contact_point + lift]),
+        contact_overlap_volume=np.tile(lens, 3))
     profile = None
     if shear_start_position is not None and len(shear_start_position) == len(position):
         profile = layers.displacement_profile(position, snap.radius, position - shear_start_position, 0.0, height,
