@@ -184,17 +184,6 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
     bottom = snap.facet_point[cap_bottom]
     top = snap.facet_point[cap_top]
     height = float(top[2] - bottom[2])
-    displacement = (bottom - bottom_start)[:2]
-    tau = -snap.facet_load[cap_bottom][:2] / area  # the soil resists the cap's drag
-    tau_top = snap.facet_load[cap_top][:2] / area  # ... and drags the top cap along
-    vertical = float(snap.facet_load[cap_top][2] / area)
-    direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
-    if signed:
-        gamma, shear = float(displacement @ direction / height), float(tau @ direction)
-        shear_top = float(tau_top @ direction)
-    else:
-        gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
-        shear_top = float(np.linalg.norm(tau_top))
 
     # Uniformity: ten layers of equal height between the caps.
     distance = np.linalg.norm(snap.position[snap.contact_j] - snap.position[snap.contact_i], axis=1)
@@ -208,7 +197,6 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
         top_moved = top - (top_start if top_start is not None else top)
         profile = layers.displacement_profile(snap.position, snap.radius, snap.position - shear_start_position,
                                               bottom[2], top[2], bottom - bottom_start, top_moved)
-    nan = float("nan")
 
     sphere_radius = measure.measurement_sphere_radius(height)
     centres = measure.five_sphere_centers(specimen_radius, height, z_bottom=float(bottom[2]))
@@ -221,30 +209,58 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
                                       snap.contact_i, snap.contact_j, snap.contact_force, snap.contact_point,
                                       snap.wall_ball, snap.wall_force, snap.wall_point) for c in centres]
     stress = np.array([r.stress for r in results])
-    strain_rate = np.mean([r.strain_rate for r in results], axis=0)
-    mean_stress = stress.mean(axis=0)
-    principal = analysis.principal_stresses(mean_stress).values
+    values = _row(snap, previous, cap_bottom=cap_bottom, cap_top=cap_top, bottom_start=bottom_start,
+                  tau=-snap.facet_load[cap_bottom][:2] / area,  # the soil resists the cap's drag
+                  tau_top=snap.facet_load[cap_top][:2] / area,  # ... and drags the top cap along
+                  vertical=float(snap.facet_load[cap_top][2] / area), height_reference=height_reference,
+                  direction_rad=direction_rad, signed=signed, stress=stress.mean(axis=0),
+                  strain_rate=np.mean([r.strain_rate for r in results], axis=0),
+                  porosity=float(np.mean([r.porosity for r in results])),
+                  coordination_number=float(np.mean([r.coordination_number for r in results])), profile=profile)
+    arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
+              "layer_porosity": layer_porosity, "ring_force": snap.ring_force}
+    return SpecimenMeasurement(values=values, measure_stress=stress, arrays=arrays)
+
+
+def _row(snap: Snapshot, previous: Snapshot | None, *, cap_bottom: int, cap_top: int, bottom_start: np.ndarray,
+         tau: np.ndarray, tau_top: np.ndarray, vertical: float, height_reference: float | None, direction_rad: float,
+         signed: bool, stress: np.ndarray, strain_rate: np.ndarray, porosity: float, coordination_number: float,
+         profile) -> dict[str, float]:
+    """One /series row from the caps' points and loads (the apparatus's or a periodic cell's), the
+    stress tensor and strain rate inside (compression positive; tension positive) and the layer profile."""
+    bottom, top = snap.facet_point[cap_bottom], snap.facet_point[cap_top]
+    height = float(top[2] - bottom[2])
+    displacement = (bottom - bottom_start)[:2]
+    direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
+    if signed:
+        gamma, shear = float(displacement @ direction / height), float(tau @ direction)
+        shear_top = float(tau_top @ direction)
+    else:
+        gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
+        shear_top = float(np.linalg.norm(tau_top))
+    nan = float("nan")
+    principal = analysis.principal_stresses(stress).values
     normal_force = np.abs(np.einsum("ij,ij->i", snap.contact_force, snap.contact_normal))
     rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=direction_rad)
-    xi_boundary = float("nan")
+    xi_boundary = nan
     if previous is not None and previous.step < snap.step:
         d_shear = (bottom - previous.facet_point[cap_bottom])[:2]
         d_height = height - float(previous.facet_point[cap_top][2] - previous.facet_point[cap_bottom][2])
         if np.any(d_shear) or d_height:
             xi_boundary = float(analysis.xi_from_boundary(d_shear, d_height, height, direction_rad))
-    values = {
+    return {
         "time": snap.time, "step": snap.step,
         "shear_strain": gamma, "shear_strain_x": float(displacement[0] / height),
         "shear_strain_y": float(displacement[1] / height),
         "vertical_stress": vertical, "shear_stress": shear,
         "shear_stress_x": float(tau[0]), "shear_stress_y": float(tau[1]),
-        "stress_ratio": shear / vertical if vertical > 0 else float("nan"),
-        "volumetric_strain": -(height - height_reference) / height_reference if height_reference else float("nan"),
+        "stress_ratio": shear / vertical if vertical > 0 else nan,
+        "volumetric_strain": -(height - height_reference) / height_reference if height_reference else nan,
         "height": height,
-        "porosity": float(np.mean([r.porosity for r in results])),
-        "coordination_number": float(np.mean([r.coordination_number for r in results])),
-        "psi_deg": float(analysis.psi_deg(mean_stress, direction_rad)),
-        "xi_deg": float(analysis.xi_deg(strain_rate, direction_rad)) if np.any(strain_rate) else float("nan"),
+        "porosity": porosity,
+        "coordination_number": coordination_number,
+        "psi_deg": float(analysis.psi_deg(stress, direction_rad)),
+        "xi_deg": float(analysis.xi_deg(strain_rate, direction_rad)) if np.any(strain_rate) else nan,
         # Beyond the contract: principal stresses (paper Fig. 14), xi from the
         # caps alone, and the orientation of the mean contact force (Fig. 12).
         "sigma_1": float(principal[0]), "sigma_2": float(principal[1]), "sigma_3": float(principal[2]),
@@ -255,10 +271,6 @@ def measure_specimen(snap: Snapshot, previous: Snapshot | None, *, area: float, 
         "slip_bottom": profile.slip_bottom if profile else nan, "slip_top": profile.slip_top if profile else nan,
         "uniformity": profile.uniformity if profile else nan,
     }
-    arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
-              "layer_porosity": layer_porosity, "ring_force": snap.ring_force}
-    return SpecimenMeasurement(values=values, measure_stress=stress, arrays=arrays)
-
 
 def measure_cell(snap: Snapshot, previous: Snapshot | None, *, area: float, bottom_start: np.ndarray,
                  height_reference: float | None, direction_rad: float, signed: bool,
@@ -275,14 +287,6 @@ def measure_cell(snap: Snapshot, previous: Snapshot | None, *, area: float, bott
     bottom, top = snap.facet_point[0], snap.facet_point[1]
     height = float(top[2])
     stress = snap.cell_stress
-    displacement = (bottom - bottom_start)[:2]
-    tau = stress[:2, 2]
-    vertical = float(stress[2, 2])
-    direction = np.array([np.cos(direction_rad), np.sin(direction_rad)])
-    if signed:
-        gamma, shear = float(displacement @ direction / height), float(tau @ direction)
-    else:
-        gamma, shear = float(np.linalg.norm(displacement) / height), float(np.linalg.norm(tau))
     position = snap.unwrapped()
     # Branch lengths from the contact points (a pair's image is in its point): |point - x_i| = r_i - overlap / 2.
     arm = np.linalg.norm(snap.contact_point - snap.position[snap.contact_i], axis=1)
@@ -299,44 +303,18 @@ def measure_cell(snap: Snapshot, previous: Snapshot | None, *, area: float, bott
     profile = None
     if shear_start_position is not None and len(shear_start_position) == len(position):
         profile = layers.displacement_profile(position, snap.radius, position - shear_start_position, 0.0, height,
-                                              np.zeros(2), -displacement)
-    nan = float("nan")
+                                              np.zeros(2), -(bottom - bottom_start)[:2])
     # The lab velocity: each ball's own plus the affine field's (the cell's rate since the last record).
     if previous is not None and previous.time < snap.time and len(previous.position) == len(snap.position):
         rate_velocity = (position - previous.unwrapped()) / (snap.time - previous.time)
     else:
         rate_velocity = snap.velocity
-    strain_rate = measure.strain_rate(position, rate_velocity)
-    principal = analysis.principal_stresses(stress).values
-    normal_force = np.abs(np.einsum("ij,ij->i", snap.contact_force, snap.contact_normal))
-    rose = analysis.rose_diagram(snap.contact_normal, normal_force, direction_rad=direction_rad)
-    xi_boundary = nan
-    if previous is not None and previous.step < snap.step:
-        d_shear = (bottom - previous.facet_point[0])[:2]
-        d_height = height - float(previous.facet_point[1][2])
-        if np.any(d_shear) or d_height:
-            xi_boundary = float(analysis.xi_from_boundary(d_shear, d_height, height, direction_rad))
     ball_count = len(snap.position)
-    values = {
-        "time": snap.time, "step": snap.step,
-        "shear_strain": gamma, "shear_strain_x": float(displacement[0] / height),
-        "shear_strain_y": float(displacement[1] / height),
-        "vertical_stress": vertical, "shear_stress": shear,
-        "shear_stress_x": float(tau[0]), "shear_stress_y": float(tau[1]),
-        "stress_ratio": shear / vertical if vertical > 0 else nan,
-        "volumetric_strain": -(height - height_reference) / height_reference if height_reference else nan,
-        "height": height,
-        "porosity": 1.0 - solid / (area * height),
-        "coordination_number": 2.0 * len(snap.contact_i) / ball_count if ball_count else 0.0,
-        "psi_deg": float(analysis.psi_deg(stress, direction_rad)),
-        "xi_deg": float(analysis.xi_deg(strain_rate, direction_rad)) if np.any(strain_rate) else nan,
-        "sigma_1": float(principal[0]), "sigma_2": float(principal[1]), "sigma_3": float(principal[2]),
-        "xi_boundary_deg": xi_boundary,
-        "force_orientation_deg": analysis.rose_principal_deg(rose),
-        "shear_stress_top": shear, "shear_stress_bottom": shear,
-        "slip_bottom": profile.slip_bottom if profile else nan, "slip_top": profile.slip_top if profile else nan,
-        "uniformity": profile.uniformity if profile else nan,
-    }
+    values = _row(snap, previous, cap_bottom=0, cap_top=1, bottom_start=bottom_start, tau=stress[:2, 2],
+                  tau_top=stress[:2, 2], vertical=float(stress[2, 2]), height_reference=height_reference,
+                  direction_rad=direction_rad, signed=signed, stress=stress,
+                  strain_rate=measure.strain_rate(position, rate_velocity), porosity=1.0 - solid / (area * height),
+                  coordination_number=2.0 * len(snap.contact_i) / ball_count if ball_count else 0.0, profile=profile)
     arrays = {"layer_displacement": profile.displacement if profile else np.full((layers.LAYERS, 2), np.nan),
               "layer_porosity": layer_porosity}  # no rings: no ring_force
     return SpecimenMeasurement(values=values, measure_stress=stress[None], arrays=arrays)

@@ -264,7 +264,14 @@ def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: ve
     for i in range(particle_count):
         cell = cell_of[i]
         cell_particles[cell_start[cell] + ti.atomic_add(cell_fill[cell], 1)] = i
-    for c in range(cell_count):  # insertion sort of each (short) cell
+    sort_each_cell(cell_start, cell_particles, cell_count)
+
+
+@ti.func
+def sort_each_cell(cell_start: ti.template(), cell_particles: ti.template(), cell_count: ti.i32):
+    """Insertion sort of each (short) cell's particles by index, so the order never depends on the
+    scatter's thread scheduling. Call at a kernel's top level (its loop is the kernel's parallel loop)."""
+    for c in range(cell_count):
         start, end = cell_start[c], cell_start[c + 1]
         for k in range(start + 1, end):
             value = cell_particles[k]

@@ -38,7 +38,7 @@ from tdem.solver import laws
 from tdem.solver.launch import launcher, read
 from tdem.solver.neighbors import (ACTIVE, COUNT_MARGIN, FORCE, OWNER, PARTNER, ROLL, SHEAR, CellGrid, ContactSlots,
                                    HistoryStash, NeighborSearch, ReverseList, _blocks, _grown, exclusive_scan,
-                                   stash_history)
+                                   sort_each_cell, stash_history)
 from tdem.solver.storage import F1, F2, I1, I2, MASS, RADIUS, V1, V2, X, View, scalars, vectors
 
 vec3 = ti.math.vec3
@@ -194,15 +194,7 @@ def bin_wrapped(pv: V2, ball_count: ti.i32, cell_count: ti.i32, cell_size: vec3,
     for i in range(ball_count):
         c = cell_of_ball[i]
         cell_particles[cell_start[c] + ti.atomic_add(cell_fill[c], 1)] = i
-    for c in range(cell_count):
-        start, end = cell_start[c], cell_start[c + 1]
-        for k in range(start + 1, end):
-            value = cell_particles[k]
-            m = k - 1
-            while m >= start and cell_particles[m] > value:
-                cell_particles[m + 1] = cell_particles[m]
-                m -= 1
-            cell_particles[m + 1] = value
+    sort_each_cell(cell_start, cell_particles, cell_count)
 
 
 COUNT, FILL = 0, 1  # row_partners' modes
