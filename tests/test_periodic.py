@@ -195,24 +195,33 @@ def test_a_periodic_config_refuses_what_a_cell_cannot_have():
         config.load_text(text, overrides=('caps.kind="glued"',))
 
 
-def test_a_small_cell_sheared_end_to_end(tmp_path):
+SETS = ["stages.3.target_strain=0.04", "output.snapshot_every=0", "output.checkpoint_every=2000"]
+
+
+@pytest.fixture(scope="module")
+def quick_cell(tmp_path_factory):
+    """The quick cell's config with the SETS and its run folder."""
+    from tdem.cli import main
+
+    folder = tmp_path_factory.mktemp("cell")
+    path = folder / "cell.toml"
+    path.write_text(QUICK_PERIODIC.read_text())
+    args = ["run", str(path), "--out", str(folder / "run")]
+    for s in SETS:
+        args += ["--set", s]
+    assert main(args) == 0
+    return path, folder / "run"
+
+
+def test_a_small_cell_sheared_end_to_end(quick_cell):
     """The quick cell generated, consolidated to 200 kPa and sheared 4 % drained: the servo holds sigma_zz,
     the shear strain is the cell's offset over its height, the layers' porosities average to the cell's,
     and the series' stress is the Love-Weber average recomputed here from the snapshot's contacts
     (branches rebuilt from the contact points)."""
     import h5py
 
-    from tdem.cli import main
-
-    text = QUICK_PERIODIC.read_text()
-    path = tmp_path / "cell.toml"
-    path.write_text(text)
-    sets = ["stages.3.target_strain=0.04", "output.snapshot_every=0"]
-    args = ["run", str(path), "--out", str(tmp_path / "run")]
-    for s in sets:
-        args += ["--set", s]
-    assert main(args) == 0
-    with h5py.File(tmp_path / "run" / "results.h5", "r") as f:
+    _, run = quick_cell
+    with h5py.File(run / "results.h5", "r") as f:
         series = f["series"]
         shear = series["stage"][()] == 3
         sigma = series["vertical_stress"][()][shear]
@@ -303,3 +312,26 @@ def test_moving_the_balls_in_memory_keeps_every_pair_across_the_boundaries():
     assert after.keys() == before.keys()
     for key in before:
         assert np.array_equal(after[key], before[key]), key
+
+
+def test_a_cell_continued_from_its_consolidation_is_the_same_run(quick_cell, tmp_path):
+    """`--from RUN --stage consolidate`: the checkpoint holds the cell's edges, the balls' edge counts,
+    each pair's image, the velocity gradient and the servo; the shear run from it is the original's,
+    series and final snapshot, byte for byte."""
+    import h5py
+
+    from tdem.cli import main
+
+    path, reference = quick_cell
+    args = ["run", str(path), "--out", str(tmp_path / "from"), "--from", str(reference), "--stage", "consolidate"]
+    for s in SETS:
+        args += ["--set", s]
+    assert main(args) == 0
+
+    def content(out):
+        with h5py.File(out / "results.h5", "r") as f:
+            last = max(f["snapshots"], key=int)
+            rows = {k: v[()].tobytes() for k, v in f["series"].items()}
+            return rows, last, {k: v[()].tobytes() for k, v in f["snapshots"][last].items()}
+
+    assert content(tmp_path / "from") == content(reference)
