@@ -184,7 +184,7 @@ PERIODIC_WORKER = textwrap.dedent("""
     rng = np.random.default_rng(3)
     sides = (6.5e-3, 6.5e-3, 6.5e-3)
     position, radius = random_cloud(70, 0.5e-3, 0.9e-3, sides, rng, gap=1.0)
-    sim = cell_sim(position, rng.normal(0.0, 0.2, position.shape), sides, radius=radius, skin=1.0e-4,
+    sim = cell_sim(position, rng.normal(0.0, 0.2, position.shape), sides, radius=radius, skin=4.0e-5,
                    damping=0.7, params=family(emod=1.0e6, fric=0.5, rr_fric=0.2, dp_nratio=0.2, dp_sratio=0.2))
     sim.control.gradient = (40.0, -20.0, -5.0)
     sim.step(1500)
