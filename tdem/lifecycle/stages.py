@@ -19,7 +19,7 @@ import numpy as np
 
 from tdem.apparatus.specimen import CAP_BOTTOM, CAP_TOP
 from tdem.errors import RunFailed  # stages raise it (the one error family, tdem.errors)
-from tdem.solver import boundaries, laws
+from tdem.solver import boundaries, laws, periodic
 from tdem.solver.model import BALL_BALL, BALL_FACET, BALL_PEBBLE
 from tdem.solver.simulation import Simulation
 
@@ -210,9 +210,7 @@ def ball_positions(sim: Simulation) -> np.ndarray:
     position = sim.state.position.to_numpy()[:b]
     if not sim.model.periodic:
         return position
-    from tdem.solver.periodic import unwrap_offsets
-
-    return position + unwrap_offsets(sim.state.ball_unwrap.to_numpy()[:b], sim.state.cell.edges())
+    return position + periodic.unwrap_offsets(sim.state.ball_unwrap.to_numpy()[:b], sim.state.cell.edges())
 
 
 def check_state(sim: Simulation) -> str | None:
