@@ -40,7 +40,7 @@ class Specimen:
     initial_scale: float
     rings: RingGeometry
 
-    periodic = False  # tdem.apparatus.cell.Cell: the periodic cell, driven through the same four calls
+    periodic = False  # tdem.apparatus.cell.Cell is the periodic cell, which the stages drive through the same calls
 
     def vertical(self, sim: Simulation) -> tuple[float, float, float]:
         """(vertical stress on the top cap [Pa], height between the caps [m], summed top-cap contact
