@@ -272,19 +272,29 @@ def _profile(run: RunData, states, out: Path) -> Path:
         displacement = snap.get("displacement")
         if displacement is None:
             displacement = np.zeros_like(snap["position"])
-        count = max(1, int(round((z_top - z_bottom) / layer)))
-        mean_u, mean_z, _ = layers.layer_means(snap["position"], snap["radius"], displacement, z_bottom, z_top, count)
         direction = analysis.rotation_to_shear_frame(run.shear_direction_rad)[0, :2]
-        z, u = mean_z - z_bottom, mean_u @ direction
-        color = f"C{k % 10}"
-        ax.plot(1e3 * u, 1e3 * z, "-o", ms=4, color=color, label=label)
         height = z_top - z_bottom
         cap = info.shear_strain * height if info.shear_strain is not None else np.nan
-        ax.plot([1e3 * cap, 0.0], [0.0, 1e3 * height], ls="--", lw=0.8, color=color)
+        color = f"C{k % 10}"
+        if "cell_width" in attrs:
+            # A periodic cell: its series' profile, from unwrapped positions (a snapshot holds wrapped ones),
+            # in the cell's frame: the bottom images still, the top ones moved by -gamma H.
+            row = np.flatnonzero(np.asarray(run.series["step"]) == info.step)
+            profile = np.asarray(run.series["layer_displacement"][row[-1]]) if len(row) else np.full((10, 2), np.nan)
+            z, u = (np.arange(len(profile)) + 0.5) * height / len(profile), profile @ direction
+            uniform = ([0.0, -1e3 * cap], [0.0, 1e3 * height])
+        else:
+            count = max(1, int(round((z_top - z_bottom) / layer)))
+            mean_u, mean_z, _ = layers.layer_means(snap["position"], snap["radius"], displacement, z_bottom, z_top,
+                                                   count)
+            z, u = mean_z - z_bottom, mean_u @ direction
+            uniform = ([1e3 * cap, 0.0], [0.0, 1e3 * height])
+        ax.plot(1e3 * u, 1e3 * z, "-o", ms=4, color=color, label=label)
+        ax.plot(*uniform, ls="--", lw=0.8, color=color)
     ax.plot([], [], ls="--", color="k", lw=0.8, label="uniform shear (straight line)")
     ax.set_xlabel("displacement along the shear direction since shear began [mm]")
     ax.set_ylabel("height above the bottom cap [mm]")
-    ax.set_title(f"{run.path.parent.name}: displacement profile, mean per ring layer (cf. paper Fig. 13)", fontsize=9)
+    ax.set_title(f"{run.path.parent.name}: displacement profile, mean per layer (cf. paper Fig. 13)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, out, "profile")
