@@ -312,9 +312,14 @@ def _slice(run: RunData, states, out: Path) -> Path:
 
     norm = mcolors.Normalize(0.0, top_force)
     for ax, (label, info), snap, fn in zip(axes, chosen, snaps, forces):
-        position = _in_shear_frame(snap["position"], run.shear_direction_rad)
         pairs = snap.get("contact_pairs", np.zeros((0, 2), np.int64)).reshape(-1, 2).astype(np.int64)
-        a, b = position[pairs[:, 0]], position[pairs[:, 1]]
+        points, ends = snap["position"], snap["position"][pairs[:, 1]]
+        if "cell_width" in snap["attrs"]:  # a periodic cell, centred; a partner may be an image across a boundary
+            centre = np.array([0.5 * float(snap["attrs"]["cell_width"])] * 2 + [0.0])
+            points = points - centre
+            ends = 2.0 * (snap["contact_point"] - centre) - points[pairs[:, 0]]
+        position = _in_shear_frame(points, run.shear_direction_rad)
+        a, b = position[pairs[:, 0]], _in_shear_frame(ends, run.shear_direction_rad)
         keep = np.abs(0.5 * (a[:, 1] + b[:, 1])) <= SLAB_HALF_WIDTH
         segments = 1e3 * np.stack([a[keep][:, [0, 2]], b[keep][:, [0, 2]]], axis=1)
         f = fn[keep]
