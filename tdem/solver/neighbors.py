@@ -329,21 +329,28 @@ def place_partner(pv: ti.template(), ps: ti.template(), skin: ti.f64, i: ti.i32,
     cutoff = ri + ps[RADIUS, q] + skin
     if (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
         if n < room:
-            slot = base + n
-            si[slot, PARTNER] = q
-            si[slot, OWNER] = i
-            for v in ti.static(range(4)):
-                sv[slot, v] = vec3(0.0)
-            si[slot, ACTIVE] = 0
-            for k in range(old_start[i], old_start[i] + old_count[i]):
-                if old_si[k, PARTNER] == q:
-                    sv[slot, SHEAR] = old_sv[k, SHEAR]
-                    sv[slot, ROLL] = old_sv[k, ROLL]
-                    si[slot, ACTIVE] = old_si[k, ACTIVE]
+            write_slot(base + n, i, q, old_start, old_count, old_sv, old_si, sv, si)
             n += 1
         else:
             short[0] = 1
     return n
+
+
+@ti.func
+def write_slot(slot: ti.i32, i: ti.i32, q: ti.i32, old_start: ti.template(), old_count: ti.template(),
+               old_sv: ti.template(), old_si: ti.template(), sv: ti.template(), si: ti.template()):
+    """Slot ``slot`` <- the pair (i, q), its loads zero, with the history ball i's old row held for q
+    (none if it was not listed)."""
+    si[slot, PARTNER] = q
+    si[slot, OWNER] = i
+    for v in ti.static(range(4)):
+        sv[slot, v] = vec3(0.0)
+    si[slot, ACTIVE] = 0
+    for k in range(old_start[i], old_start[i] + old_count[i]):
+        if old_si[k, PARTNER] == q:
+            sv[slot, SHEAR] = old_sv[k, SHEAR]
+            sv[slot, ROLL] = old_sv[k, ROLL]
+            si[slot, ACTIVE] = old_si[k, ACTIVE]
 
 
 @ti.kernel

@@ -36,9 +36,9 @@ import taichi as ti
 
 from tdem.solver import laws
 from tdem.solver.launch import launcher, read
-from tdem.solver.neighbors import (ACTIVE, COUNT_MARGIN, FORCE, OWNER, PARTNER, ROLL, SHEAR, CellGrid, ContactSlots,
+from tdem.solver.neighbors import (ACTIVE, COUNT_MARGIN, FORCE, OWNER, PARTNER, CellGrid, ContactSlots,
                                    HistoryStash, NeighborSearch, ReverseList, _blocks, _grown, exclusive_scan,
-                                   sort_each_cell, stash_history)
+                                   sort_each_cell, stash_history, write_slot)
 from tdem.solver.storage import F1, F2, I1, I2, MASS, RADIUS, V1, V2, X, View, scalars, vectors
 
 vec3 = ti.math.vec3
@@ -239,18 +239,8 @@ def row_partners(mode: ti.template(), pv: ti.template(), ps: ti.template(), cell
                             if code // 9 == row and d.norm_sqr() < cutoff * cutoff:
                                 if ti.static(mode == FILL):
                                     if n < room:
-                                        slot = base + n
-                                        si[slot, PARTNER] = q
-                                        si[slot, OWNER] = i
-                                        image[slot] = code
-                                        for v in ti.static(range(4)):
-                                            sv[slot, v] = vec3(0.0)
-                                        si[slot, ACTIVE] = 0
-                                        for m in range(old_start[i], old_start[i] + old_count[i]):
-                                            if old_si[m, PARTNER] == q:
-                                                sv[slot, SHEAR] = old_sv[m, SHEAR]
-                                                sv[slot, ROLL] = old_sv[m, ROLL]
-                                                si[slot, ACTIVE] = old_si[m, ACTIVE]
+                                        write_slot(base + n, i, q, old_start, old_count, old_sv, old_si, sv, si)
+                                        image[base + n] = code
                                     else:
                                         short[0] = 1
                                 n += 1
