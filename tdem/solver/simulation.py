@@ -34,12 +34,13 @@ vec3 = ti.math.vec3
 @functools.cache
 def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
     """The step kernel of a law key (tdem.solver.laws.family_laws), a ring kind (boundaries.RING_KINDS)
-    and whether the balls are in a periodic cell (tdem.solver.periodic), built once per process (compile-time choices closed over, not template arguments: a compute
-    graph takes only ndarrays and scalars).
+    and whether the balls are in a periodic cell (tdem.solver.periodic), built once per process
+    (compile-time choices closed over, not template arguments: a compute graph takes only ndarrays
+    and scalars).
 
     On the CPU the boundaries' loops after the gather (grips, rings, pebbles: at most a few
     thousand light iterations) run serially on the launching thread: handing a loop to Taichi's
-    thread pool costs about 40 us here, more than their work. On a GPU they stay parallel.
+    thread pool costs tens of microseconds, more than their work. On a GPU they stay parallel.
     """
     serial = runtime.active_arch() in (None, "cpu")
 
