@@ -135,7 +135,8 @@ def read_snapshot(sim: Simulation) -> Snapshot:
         stress = 0.5 * (contact + contact.T) + kinetic
         facet_point = cell_points(edges)
         area = float(edges[0] * edges[1])
-        cell = dict(unwrap=periodic.unwrap_offsets(s.ball_unwrap.to_numpy()[:b], edges), cell_stress=stress, cell_kinetic_stress=kinetic,
+        cell = dict(unwrap=periodic.unwrap_offsets(s.ball_unwrap.to_numpy()[:b], edges), cell_stress=stress,
+                    cell_kinetic_stress=kinetic,
                     facet_load=np.array([-stress[:, 2] * area, stress[:, 2] * area]))
     return Snapshot(
         step=s.step, time=sim.time,

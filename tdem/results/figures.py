@@ -468,7 +468,8 @@ def _draw_uniformity(runs, curves, labels, out: Path) -> Path:
         periodic = (run.config.get("specimen") or {}).get("kind") == "periodic"
         fraction = (layers_u[:, 0] + (imposed if periodic else 0.0)) / imposed if imposed else layers_u[:, 0] * np.nan
         height = (np.arange(len(fraction)) + 0.5) / len(fraction)
-        left.plot(fraction, height, "-o", ms=3, color=color, label=f"{label} (gamma {_pct(curve['shear_strain'][-1]):.0f} %)")
+        gamma = _pct(curve["shear_strain"][-1])
+        left.plot(fraction, height, "-o", ms=3, color=color, label=f"{label} (gamma {gamma:.0f} %)")
         right.plot(_pct(curve["shear_strain"]), curve["uniformity"], "-", color=color, label=label)
     left.plot([1.0, 0.0], [0.0, 1.0], "--", color="k", lw=0.8, label="uniform shear")
     left.set_xlabel("layer displacement / the bottom's relative to the top [-]")
