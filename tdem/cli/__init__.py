@@ -297,7 +297,7 @@ def _add_report_parsers(sub) -> None:
     export.add_argument("run_dir", help="a directory holding results.h5")
     export.add_argument("--xdmf", action="store_true", help="results.xdmf pointing into results.h5 (no copy; the "
                                                             "balls' vertex cells in results_cells.h5)")
-    export.add_argument("--vtk", action="store_true", help="vtk/*.vtp per snapshot and snapshots.pvd")
+    export.add_argument("--vtk", action="store_true", help="a VTK PolyData file (.vtp) per snapshot in vtk/, and snapshots.pvd")
     export.add_argument("--csv", action="store_true", help="series.csv, a header naming each column and unit")
     export.add_argument("--curve", action="store_true", help="shear_curve.csv: the shear stage's shear_strain, "
                                                              "stress_ratio, volumetric_strain (a --lab file; only "
