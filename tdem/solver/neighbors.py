@@ -68,9 +68,11 @@ class ContactSlots:
     (tdem.solver.periodic); elsewhere it is one unused entry.
     """
 
-    # What a checkpoint holds: the loads are rewritten by every step before they are read, the
-    # owners follow from start.
-    NAMES = ("start", "count", "partner", "shear", "roll", "active")
+    # What a checkpoint holds: the owners follow from start. The loads too: a stage that starts
+    # from a checkpoint reads them before its first step (a periodic cell's stress, the cap grips'
+    # load: the servo's first update).
+    NAMES = ("start", "count", "partner", "shear", "roll", "active", "force", "torque")
+    LOADS = ("force", "torque")  # absent from checkpoints written before they were kept: zero
 
     def __init__(self, ball_count: int, capacity: int, *, periodic: bool = False):
         self.ball_count = ball_count
@@ -110,6 +112,8 @@ class ContactSlots:
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Fill from a checkpoint's ``slots_<name>`` arrays (names())."""
         for name in self.names():
+            if name in self.LOADS and f"slots_{name}" not in arrays:
+                continue
             getattr(self, name).from_numpy(arrays[f"slots_{name}"])
         start = arrays["slots_start"]
         owner = np.zeros(self.capacity, np.int32)
