@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import scenes
+from conftest import round_off
 
 N_BALLS = 200
 EMOD = 1.0e5
@@ -63,9 +64,10 @@ def test_linear_and_angular_momentum_conserved():
         seen |= touching_pairs(sim, radius)
         p, angular, _, _ = momenta(sim, radius)
         # Round-off: each step rounds every velocity (~1e-16 relative); over 4000 steps and
-        # 200 balls the sum drifts like a random walk, ~sqrt(4000 * 200) * 1e-16 ~ 1e-13.
-        assert np.abs(p - p0).max() < 1e-12 * p_scale
-        assert np.abs(angular - l0).max() < 1e-12 * l_scale
+        # 200 balls the sum drifts like a random walk, ~sqrt(4000 * 200) * 1e-16 ~ 1e-13 (in
+        # mixed precision 6e-8 a rounding, ~5e-5, under round_off(1e-12) = 5.4e-4 as well).
+        assert np.abs(p - p0).max() < round_off(1e-12) * p_scale
+        assert np.abs(angular - l0).max() < round_off(1e-12) * l_scale
     assert len(seen) > 100  # many contacts (sampled every 500 steps) with friction and rolling moments
     assert kinetic(sim, radius) < 0.9 * ke0  # and they dissipate: this is not a trivial free flight
 

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import scenes
+from conftest import round_off
 
 N = 500  # steps per contact
 EMOD = 1.0e8
@@ -99,7 +100,7 @@ def test_two_sphere_normal_impact(r2, beta):
     # Head-on: no sideways motion; momentum stays zero to round-off.
     assert np.abs(res["v"][:, 1:]).max() == 0.0
     scale = float(scenes.sphere_mass(R)) * SPEED
-    assert np.abs(res["momentum"]).max() < 1e-12 * scale
+    assert np.abs(res["momentum"]).max() < round_off(1e-12) * scale
 
 
 def test_no_tension_dashpot_restitution():
@@ -111,7 +112,7 @@ def test_no_tension_dashpot_restitution():
     assert clamped["e"] == pytest.approx(e1, rel=2.0 / N)
     assert clamped["e"] > full["e"] + 0.05
     # Same loading branch: the peak overlap does not depend on the clamp (force > 0 until after it).
-    assert clamped["peak"] == pytest.approx(full["peak"], rel=1e-12)
+    assert clamped["peak"] == pytest.approx(full["peak"], rel=round_off(1e-12))
 
 
 def sphere_plane_impact(beta, *, tangential=0.0, fric=0.0, n=N):
@@ -176,9 +177,10 @@ def test_sphere_plane_facet_load_is_the_reaction():
     sim.step(1)
     dv = sim.state.velocity.to_numpy()[0] - v0
     load = sim.facet_loads()[0]
-    np.testing.assert_allclose(load, -m * dv / dt, rtol=1e-9, atol=1e-12 * np.abs(load).max())
+    np.testing.assert_allclose(load, -m * dv / dt, rtol=max(1e-9, round_off(1e-12)),
+                               atol=round_off(1e-12) * np.abs(load).max())
     assert overlap > 0.0
-    assert load[2] == pytest.approx(-kn * overlap, rel=1e-12)  # elastic normal spring only
+    assert load[2] == pytest.approx(-kn * overlap, rel=round_off(1e-12))  # elastic normal spring only
     assert load[0] > 0.0  # friction on the ball opposes its +x slip; the facet is dragged along +x
 
 

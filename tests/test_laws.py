@@ -3,7 +3,8 @@
 A small kernel evaluates the pure Taichi functions for one contact; every
 expected number below is written out from model.md Formulas 1-2, not
 taken from tdem. The law is a few flops in f64, so agreement is asserted to
-1e-12 relative (round-off of ~10 operations is ~1e-15).
+1e-12 relative (round-off of ~10 operations is ~1e-15); in mixed precision (f32 arithmetic) to the
+same count of f32 ulps, 5.4e-4 (conftest.round_off).
 """
 
 import math
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 import taichi as ti
 
+from conftest import REAL, round_off
 from tdem.solver import laws
 
 vec3 = ti.math.vec3
@@ -92,8 +94,11 @@ def evaluate(*, family=0, r1=R1, r2=R2, m1=M1, m2=M2, overlap=1.0e-6, normal=NOR
     return res
 
 
-def close(a, b, rel=1e-12, abs_=0.0):
-    np.testing.assert_allclose(a, b, rtol=rel, atol=abs_)
+def close(a, b, rel=round_off(1e-12), abs_=0.0):
+    """a == b within ``rel``; a vector's components within ``rel`` of its magnitude (its zero components
+    hold the round-off of the others)."""
+    scale = float(np.abs(np.asarray(b, np.float64)).max(initial=0.0))
+    np.testing.assert_allclose(a, b, rtol=rel, atol=max(abs_, rel * scale if np.ndim(b) else 0.0))
 
 
 # --- constants: deformability method -----------------------------------------
@@ -110,7 +115,7 @@ def test_constants_ball_ball():
     close(r["cs"], 2 * 0.1 * math.sqrt(m_c * ks))
     close(r["kr"], ks * rbar ** 2)
     close(r["rr_limit"], RR_FRIC * rbar)
-    assert r["fric"] == FRIC and r["dp_mode"] == 0
+    assert r["fric"] == REAL(FRIC) and r["dp_mode"] == 0
     # Symmetric in the two pieces (min radius, series radius, reduced mass).
     s = evaluate(r1=R2, r2=R1, m1=M2, m2=M1, dp_nratio=0.3, dp_sratio=0.1)
     for key in ("kn", "ks", "cn", "cs", "kr", "rr_limit"):
@@ -137,7 +142,7 @@ def test_every_law_gives_the_host_the_normal_stiffness_the_device_uses(r1, r2):
         assert isinstance(law, laws.Law) and name == "rrlinear"
         row = np.zeros(laws.FAMILY_PARAM_COUNT)
         row[laws.EMOD] = EMOD
-        close(law.normal_stiffness(row, r1, r2), evaluate(r1=r1, r2=r2)["kn"], rel=1e-15)
+        close(law.normal_stiffness(row, r1, r2), evaluate(r1=r1, r2=r2)["kn"], rel=round_off(1e-15))
         close(law.normal_stiffness(row, r1, r2), math.pi * EMOD * (min(r1, r2) if r1 > 0 else r2) ** 2
               / ((r1 if r1 > 0 else 0.0) + r2))
 
@@ -173,7 +178,7 @@ def test_no_tension_clamp(dp_mode, clamped):
     kn, cn = r["kn"], r["cn"]
     assert kn * overlap - cn * separating < 0.0  # the dashpot would pull
     expected = 0.0 if clamped else kn * overlap - cn * separating
-    close(r["force"], expected * NORMAL, abs_=1e-12 * kn * overlap)
+    close(r["force"], expected * NORMAL, abs_=round_off(1e-12) * kn * overlap)
     close(r["normal_spring"], kn * overlap)  # the spring part is never clamped
 
 
@@ -266,9 +271,9 @@ def test_rolling_moment_ignores_twist():
     kr = r["ks"] * rbar ** 2
     # The twist part of the relative rotation carries no stiffness. The absolute tolerance covers
     # round-off of removing the 50 rad/s twist (~1e-16 * 50 * dt * kr).
-    close(r["roll_moment"], -kr * bend * DT, abs_=1e-14 * kr * 50 * DT)
+    close(r["roll_moment"], -kr * bend * DT, abs_=round_off(1e-14) * kr * 50 * DT)
     r = evaluate(overlap=2.0e-6, relw=50.0 * NORMAL)
-    close(r["roll_moment"], np.zeros(3), abs_=1e-14 * kr * 50 * DT)
+    close(r["roll_moment"], np.zeros(3), abs_=round_off(1e-14) * kr * 50 * DT)
 
 
 def test_rolling_moment_cap():

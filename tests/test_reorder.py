@@ -57,15 +57,15 @@ def left_in_place(sim):
 def jump_fraction(sim) -> float:
     """Fraction of consecutive balls on the device farther apart than reorder's jump (computed on
     the host: the oracle of reorder.count_jumps)."""
-    x = sim.state.pv.to_numpy()[X, : sim.model.ball_count]
+    x = sim.state.px.to_numpy()[X, : sim.model.ball_count]
     gap = np.linalg.norm(np.diff(x, axis=0), axis=1)
-    return float(np.mean(gap > reorder.JUMP_CELLS * sim.search.layout(sim.state.pv)[1]))
+    return float(np.mean(gap > reorder.JUMP_CELLS * sim.search.layout(sim.state.px)[1]))
 
 
 def decayed_on_device(sim) -> bool:
     """What a rebuild now would decide (a fresh Reorderer: the oracle's own is switched off)."""
-    return reorder.Reorderer().decayed(sim.state.pv, sim.state.slots, sim.model.ball_count,
-                                       sim.search.layout(sim.state.pv))
+    return reorder.Reorderer().decayed(sim.state.px, sim.state.slots, sim.model.ball_count,
+                                       sim.search.layout(sim.state.px))
 
 
 def assert_alike(oracle, moved, names, where=""):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import scenes
+from conftest import REAL, round_off
 
 R = 0.01
 EMOD = 5.0e7
@@ -165,10 +166,10 @@ def test_free_fall_with_local_damping(alpha):
     x, v, w = ball_state(sim)
     k = np.arange(1, n + 1)
     vz = v0[2] - (1.0 - alpha) * G * k * dt
-    assert v[2] == pytest.approx(vz[-1], rel=1e-12)
-    assert v[0] == v0[0] and v[1] == 0.0
-    assert x[2] == pytest.approx(1.0 + dt * vz.sum(), rel=1e-12)
-    assert x[0] == pytest.approx(v0[0] * n * dt, rel=1e-12)
+    assert v[2] == pytest.approx(vz[-1], rel=round_off(1e-12))
+    assert v[0] == REAL(v0[0]) and v[1] == 0.0
+    assert x[2] == pytest.approx(1.0 + dt * vz.sum(), rel=round_off(1e-12))
+    assert x[0] == pytest.approx(v0[0] * n * dt, rel=round_off(1e-12))
     assert np.all(w == 0.0)
 
 

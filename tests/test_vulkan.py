@@ -9,10 +9,16 @@ why, where no Vulkan device exists.
 Tolerances: both arches evaluate the same f64 expressions; they may round a
 few operations differently (fused multiply-adds, square roots), an ulp or so
 (1e-16 relative) per step, which contacts amplify. Over the short, calm runs
-below the observed differences are at most about 2e-15 relative; the bounds,
-1e-9 of each quantity's scale, sit six decades above that and far below any
-physical difference (a wrong law term or a lost contact moves them by 1e-3
-or more).
+below the observed differences are at most about 2e-15 relative (9e-14 for the
+springs of the specimen in shear); the bounds, 1e-9 of each quantity's scale,
+sit four decades above that and far below any physical difference (a wrong
+law term or a lost contact moves them by 1e-3 or more).
+
+In mixed precision (simulation.precision = "mixed": the law and the loads in
+f32) the same rounding differences are f32 ulps (6e-8 relative): the specimen
+in shear differs by at most 7e-7 of a quantity's scale after 300 steps (the
+rolling moments; positions 2e-9), and the bound there, MIXED_RTOL = 1e-5,
+sits a decade above that and still two below a physical difference.
 """
 
 import subprocess
@@ -29,6 +35,7 @@ from test_determinism import box_scene_toml
 # Its module fixture is computed once per test worker: keep the module on one (pytest-xdist --dist loadgroup).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("vulkan")]
 RTOL = 1e-9
+MIXED_RTOL = 1e-5  # simulation.precision = "mixed" (module docstring)
 
 PROBE = "import taichi as ti; ti.init(arch=ti.vulkan, log_level=ti.ERROR); print(ti.lang.impl.current_cfg().arch)"
 
@@ -63,11 +70,11 @@ def worker_results(tmp_path, source: str, *args: str) -> dict:
     return results
 
 
-def assert_close(a, b, name):
+def assert_close(a, b, name, rtol=RTOL):
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     assert a.shape == b.shape, name
     scale = max(float(np.abs(a).max()), 1e-300)
-    assert float(np.abs(a - b).max()) <= RTOL * scale, f"{name}: {np.abs(a - b).max():.3e} of scale {scale:.3e}"
+    assert float(np.abs(a - b).max()) <= rtol * scale, f"{name}: {np.abs(a - b).max():.3e} of scale {scale:.3e}"
 
 
 def test_explicit_balls_agree_with_cpu(vulkan, tmp_path):
@@ -105,7 +112,7 @@ WORKER = textwrap.dedent("""
     import sys
     import numpy as np
     from tdem.solver import runtime
-    runtime.init(sys.argv[1])
+    runtime.init(sys.argv[1], precision=sys.argv[6])
     from tdem import config
     from tdem.apparatus import specimen
     cfg = config.load(sys.argv[3])
@@ -119,10 +126,11 @@ WORKER = textwrap.dedent("""
 """)
 
 
-def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
+@pytest.mark.parametrize("precision, rtol", [("f64", RTOL), ("mixed", MIXED_RTOL)])
+def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path, precision, rtol):
     """A tiny specimen mid-shear (pebble rings free, bottom cap moving, top cap servoed, gravity) continued
     300 steps from the same state on each arch: positions, velocities, spins, contact history, ring and
-    cap motion, cap loads and the servo's read-back agree."""
+    cap motion, cap loads and the servo's read-back agree, in either precision."""
     from tdem import config
     from tdem.apparatus import specimen
     from tdem.lifecycle import procedure, stages
@@ -136,12 +144,12 @@ def test_specimen_continues_alike_on_vulkan(vulkan, tmp_path):
     assert sim.control.rings_free and np.any(sim.control.facet_velocity[specimen.CAP_BOTTOM])
     start = tmp_path / "start.npz"
     np.savez(start, **sim.export_arrays())
-    results = worker_results(tmp_path, WORKER, str(path), str(start), "300")
+    results = worker_results(tmp_path, WORKER, str(path), str(start), "300", precision)
     cpu, gpu = results["cpu"], results["vulkan"]
     assert not np.array_equal(cpu["ring_position"], np.load(start)["ring_position"])  # the rings moved
     for name in ("position", "velocity", "spin", "ring_position", "ring_velocity", "facet_point", "facet_loads",
                  "cap_state", "slots_shear", "slots_roll"):
-        assert_close(cpu[name], gpu[name], name)
+        assert_close(cpu[name], gpu[name], name, rtol)
     assert np.array_equal(cpu["slots_active"] * scenes.listed_slots(cpu), gpu["slots_active"] * scenes.listed_slots(gpu))
 
 

@@ -42,6 +42,7 @@ def _f(default: Any = dataclasses.MISSING, **checks: Any) -> Any:
 # Lists of choices, each written once (the config's checks, the CLI's flags, tdem.solver.runtime and
 # tdem.viz take them from here).
 ARCHES = ("cpu", "cuda", "gpu", "vulkan", "metal")  # Taichi backends
+PRECISIONS = ("f64", "mixed")  # simulation.precision: the solver's real type (tdem.solver.runtime)
 RERUN_MODES = ("none", "save", "serve", "connect")  # viz.rerun
 FRAME_VIEWS = ("cutaway", "forces", "slice")  # PNG views, live (viz.frame_views) and tdem render
 LIVE_COLORS = ("displacement", "velocity", "stage")  # viz.color_by
@@ -62,6 +63,10 @@ class SimulationConfig:
     dt: float = _f(1.0e-6, gt=0.0, doc="time step [s]")
     gravity: Vec3 = _f((0.0, 0.0, -9.81), doc="gravitational acceleration [m/s^2]")
     arch: str = _f("cpu", choices=ARCHES)
+    precision: str = _f("f64", choices=PRECISIONS,
+                        doc="\"f64\": every quantity in float64; \"mixed\": positions (and the geometry they "
+                            "meet) in float64, contact forces, springs, velocities, spins and the law's "
+                            "arithmetic in float32, for GPUs with slow float64 (explanation/performance)")
     seed: int = _f(0, min=0, max=2**63 - 1, doc="seed for every random choice of the run")
     wait_policy: str = _f("passive", choices=WAIT_POLICIES,
                           doc="arch cpu on Linux: \"passive\" lets idle cores sleep between the step's loops; "

@@ -58,7 +58,7 @@ class ResultsWriter:
     """
 
     def __init__(self, path: str | Path, *, config_text: str, arch: str, stage_names: tuple[str, ...],
-                 append: bool = False):
+                 precision: str = "f64", append: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with critical():
@@ -70,6 +70,7 @@ class ResultsWriter:
                 self.file.attrs["config"] = config_text
                 self.file.attrs["tdem_version"] = __version__
                 self.file.attrs["arch"] = arch
+                self.file.attrs["precision"] = precision
                 self.series = self.file.require_group("series")
                 self.series.attrs["stage_names"] = list(stage_names) or [""]
                 self.series.attrs["rows"] = 0

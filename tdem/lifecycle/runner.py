@@ -239,7 +239,7 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
         from tdem.lifecycle.reporters import ReporterSink
         from tdem.solver import awake, runtime, simulation
 
-    arch = runtime.init(config.simulation.arch)
+    arch = runtime.init(config.simulation.arch, precision=config.simulation.precision)
     stage_list = procedure.build_stages(config)
     names = tuple(s.name for s in stage_list)
     if config.specimen is not None:
@@ -265,8 +265,9 @@ def execute(config: Config, options: Options, interrupts: Interrupts, state: dic
             print(f"tdem: --overwrite: removed the earlier run's {', '.join(removed)} from {out}", file=sys.stderr)
     config_text = effective_toml(config)
     try:
-        writer = results_file.ResultsWriter(out / folders.RESULTS_NAME, config_text=config_text, arch=arch, stage_names=names,
-                                  append=options.resume)
+        writer = results_file.ResultsWriter(out / folders.RESULTS_NAME, config_text=config_text, arch=arch,
+                                            precision=config.simulation.precision, stage_names=names,
+                                            append=options.resume)
     except OSError as err:
         raise OutputError(f"{out / folders.RESULTS_NAME}: cannot open it for writing ({err}); "
                           "is another program holding it open?") from None

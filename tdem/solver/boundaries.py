@@ -36,7 +36,8 @@ import taichi as ti
 
 from tdem.solver import laws
 from tdem.solver.laws import BALL_FACET, BALL_PEBBLE
-from tdem.solver.storage import F1, F2, I1, I2, MASS, RADIUS, REF, RINGS_FREE, V1, V2, V3, View, X, scalars, vectors
+from tdem.solver.storage import (F1, I1, I2, MASS, P1, P2, R1, R2, RADIUS, REF, RINGS_FREE, V2, V3, View, X, vectors64,
+                                 pos3, scalars, vectors)
 from tdem.solver.storage import V as VEL
 from tdem.solver.neighbors import ACTIVE as SLOT_ACTIVE
 from tdem.solver.neighbors import FORCE as SLOT_FORCE
@@ -110,8 +111,9 @@ RING, ACTIVE = range(2)  # smooth rings bi
 
 
 @ti.func
-def damped(load: vec3, velocity: vec3, alpha: ti.f64) -> vec3:
-    """Cundall local damping applied component-wise."""
+def damped(load, velocity, alpha):
+    """Cundall local damping applied component-wise (in the type of ``load``: a ball's real vectors, a
+    ring's f64 ones)."""
     out = load
     for c in ti.static(range(3)):
         out[c] = load[c] - alpha * ti.abs(load[c]) * ti.math.sign(velocity[c])
@@ -119,14 +121,14 @@ def damped(load: vec3, velocity: vec3, alpha: ti.f64) -> vec3:
 
 
 @ti.func
-def move_ring(rv: ti.template(), r: ti.i32, force: vec3, mass: ti.f64, free: ti.f64, drive: vec3, alpha: ti.f64,
+def move_ring(rv: ti.template(), r: ti.i32, force: pos3, mass: ti.f64, free: ti.f64, drive: pos3, alpha: ti.f64,
               dt: ti.f64):
     """Ring r takes its load ``force`` and moves one step: x-y only, locally damped like a ball;
     while the rings are not free (``free`` 0) it moves at ``drive``'s x-y instead (zero: held)."""
     rv[r, LOAD] = force
-    v = vec3(drive[0], drive[1], 0.0)
+    v = pos3(drive[0], drive[1], 0.0)
     if free > 0.5:
-        v = rv[r, VELOCITY] + damped(vec3(force[0], force[1], 0.0), rv[r, VELOCITY], alpha) / mass * dt
+        v = rv[r, VELOCITY] + damped(pos3(force[0], force[1], 0.0), rv[r, VELOCITY], alpha) / mass * dt
         v[2] = 0.0
     rv[r, VELOCITY] = v
     rv[r, POSITION] += v * dt
@@ -139,8 +141,8 @@ EVERY_PLANE = -1  # a Planes.near entry with every bit set
 class Planes:
     """Infinite planes (the caps and any listed facets), translating with the control's velocity.
 
-    fg: (F, 2) vec3 [POINT] current point [m], [NORMAL] unit normal into the domain.
-    fv: (B, F, 3) vec3 [SHEAR], [ROLL] history, [FORCE] force on the ball [N];
+    fg: (F, 2) vec3 f64 [POINT] current point [m], [NORMAL] unit normal into the domain.
+    fv: (B, F, 3) vec3 of the real type [SHEAR], [ROLL] history, [FORCE] force on the ball [N];
     fa: (B, F) i32 1 while in contact. Piece 1 is the plane, piece 2 the ball,
     so the normal is the plane's; family BALL_FACET.
     near: (B,) i32, bit f set when ball i may touch plane f before the next neighbour rebuild
@@ -156,13 +158,13 @@ class Planes:
     def __init__(self, model, points: np.ndarray):
         b, f = model.ball_count, model.facet_count
         self.count = f
-        self.fg = vectors(f, 2)
+        self.fg = vectors64(f, 2)
         self.fv = vectors(b, f, 3)
         self.fa = scalars(ti.i32, b, f)
         self.near = scalars(ti.i32, b)
         self.near.fill(EVERY_PLANE)
-        self.block_load = vectors((b + BLOCK - 1) // BLOCK, f)
-        self.load = vectors(f)
+        self.block_load = vectors64((b + BLOCK - 1) // BLOCK, f)
+        self.load = vectors64(f)
         geometry = np.zeros((max(f, 1), 2, 3))
         geometry[:f, POINT] = np.asarray(points, np.float64).reshape(-1, 3)[:f]
         geometry[:f, NORMAL] = model.facet_normal
@@ -180,19 +182,20 @@ class Planes:
 
     @staticmethod
     @ti.func
-    def ball_contacts(law_key: ti.template(), params: F2, fg: V2, fv: V3, fa: I2, near: I1, facet_velocity: V1,
-                      facet_count: ti.i32, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3, ri: ti.f64,
-                      mi: ti.f64, force: ti.template(), torque: ti.template()):
+    def ball_contacts(law_key: ti.template(), params: R2, fg: P2, fv: V3, fa: I2, near: I1, facet_velocity: P1,
+                      facet_count: ti.i32, dt: float, i: ti.i32, xi: pos3, vi: vec3, wi: vec3, ri: float,
+                      mi: float, force: ti.template(), torque: ti.template()):
         mask = near[i]
         for f in range(facet_count):
             if f < MASKED_PLANES and (mask >> f) & 1 == 0:
                 continue
-            normal = fg[f, NORMAL]
-            overlap = ri - (xi - fg[f, POINT]).dot(normal)
+            plane_normal = fg[f, NORMAL]
+            overlap = ti.cast(ri - (xi - fg[f, POINT]).dot(plane_normal), float)
+            normal = ti.cast(plane_normal, float)
             was_active = fa[i, f]
             if overlap > 0.0 or was_active == 1:
                 arm = -(ri - 0.5 * overlap) * normal
-                rel_velocity = vi + wi.cross(arm) - facet_velocity[f]
+                rel_velocity = vi + wi.cross(arm) - ti.cast(facet_velocity[f], float)
                 r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_FACET]), params, BALL_FACET, -1.0, ri, -1.0, mi, overlap, normal, rel_velocity, wi,
                                   0.5 * wi, fv[i, f, SHEAR], fv[i, f, ROLL], was_active, dt)
                 fv[i, f, SHEAR] = r.shear_spring
@@ -204,40 +207,40 @@ class Planes:
 
     @staticmethod
     @ti.func
-    def advance(fg: V2, facet_velocity: V1, facet_count: ti.i32, dt: ti.f64):
+    def advance(fg: P2, facet_velocity: P1, facet_count: ti.i32, dt: ti.f64):
         ti.loop_config(serialize=True)
         for f in range(facet_count):
             fg[f, POINT] += facet_velocity[f] * dt
 
 
 @ti.kernel
-def mark_near_planes(pv: V2, ps: F2, fg: V2, fa: I2, near: I1, ball_count: ti.i32, facet_count: ti.i32,
+def mark_near_planes(px: P2, ps: R2, fg: P2, fa: I2, near: I1, ball_count: ti.i32, facet_count: ti.i32,
                      skin: ti.f64):
     """Planes.near at a neighbour rebuild: the planes each ball touches or is within ``skin`` of
     (its gap to them below the skin), every plane past MASKED_PLANES besides."""
     for i in range(ball_count):
         mask = 0
         for f in range(ti.min(facet_count, MASKED_PLANES)):
-            gap = (pv[X, i] - fg[f, POINT]).dot(fg[f, NORMAL]) - ps[RADIUS, i]
+            gap = (px[X, i] - fg[f, POINT]).dot(fg[f, NORMAL]) - ps[RADIUS, i]
             if gap < skin or fa[i, f] == 1:
                 mask |= 1 << f
         near[i] = mask
 
 
 @ti.kernel
-def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: V2, load: V1):
+def plane_loads(fv: V3, ball_count: ti.i32, facet_count: ti.i32, block_load: P2, load: P1):
     """load[f] = force the balls exert on plane f [N]: partial sums per block of balls, then over
     the blocks in order (deterministic, parallel)."""
     blocks = (ball_count + BLOCK - 1) // BLOCK
     for pair in range(blocks * facet_count):
         block = pair // facet_count
         f = pair % facet_count
-        partial = vec3(0.0)
+        partial = pos3(0.0)
         for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
             partial -= fv[i, f, FORCE]
         block_load[block, f] = partial
     for f in range(facet_count):
-        total = vec3(0.0)
+        total = pos3(0.0)
         for block in range(blocks):
             total += block_load[block, f]
         load[f] = total
@@ -250,8 +253,8 @@ def cap_state_kernel(law_key: str):
     law = laws.family_laws(law_key)[BALL_FACET]
 
     @ti.kernel
-    def cap_state(fv: V3, fa: I2, fg: V2, ps: F2, params: F2, ball_count: ti.i32, cap: ti.i32, other_cap: ti.i32,
-                  block_load: V2, out: F1):
+    def cap_state(fv: V3, fa: I2, fg: P2, ps: R2, params: R2, ball_count: ti.i32, cap: ti.i32, other_cap: ti.i32,
+                  block_load: P2, out: F1):
         """What the servo needs in one launch and one read-back.
 
         out[0] <- z force of the balls on plane `cap` [N]; out[1] <- the summed
@@ -262,18 +265,18 @@ def cap_state_kernel(law_key: str):
         """
         blocks = (ball_count + BLOCK - 1) // BLOCK
         for block in range(blocks):
-            load = 0.0
-            stiffness = 0.0
+            load = ti.f64(0.0)
+            stiffness = ti.f64(0.0)
             for i in range(block * BLOCK, ti.min(ball_count, (block + 1) * BLOCK)):
                 if fa[i, cap] == 1:
                     load -= fv[i, cap, FORCE][2]
                     stiffness += ti.static(law.constants)(params, BALL_FACET, -1.0, ps[RADIUS, i], -1.0,
                                                           ps[MASS, i]).kn
-            block_load[block, 0] = vec3(load, stiffness, 0.0)
+            block_load[block, 0] = pos3(load, stiffness, 0.0)
         ti.loop_config(serialize=True)
         for _ in range(1):  # one serial task: its locals never cross a task boundary (SPIR-V backends)
-            total_load = 0.0
-            total_stiffness = 0.0
+            total_load = ti.f64(0.0)
+            total_stiffness = ti.f64(0.0)
             for block in range(blocks):
                 total_load += block_load[block, 0][0]
                 total_stiffness += block_load[block, 0][1]
@@ -285,9 +288,9 @@ def cap_state_kernel(law_key: str):
 
 
 class Rings:
-    """What every ring kind holds: rv (R, 3) vec3 [POSITION] centre [m], [VELOCITY] [m/s],
+    """What every ring kind holds: rv (R, 3) vec3 f64 [POSITION] centre [m], [VELOCITY] [m/s],
     [LOAD] the balls' resultant load [N]; and, for smooth rings only, per-ball contact arrays
-    bv (B, 3) vec3 [SHEAR, ROLL, FORCE on the ball], bi (B, 2) i32 [RING, ACTIVE] and a block
+    bv (B, 3) vec3 of the real type [SHEAR, ROLL, FORCE on the ball], bi (B, 2) i32 [RING, ACTIVE] and a block
     scratch (nb, R). A kind without rings keeps one-entry arrays (the step kernel's signature
     is the same for all)."""
 
@@ -299,10 +302,10 @@ class Rings:
         count = rings.count if rings is not None else 0
         b = model.ball_count if per_ball else 0
         self.per_ball = per_ball
-        self.rv = vectors(count, 3)
+        self.rv = vectors64(count, 3)
         self.bv = vectors(b, 3)
         self.bi = scalars(ti.i32, b, 2)
-        self.block = vectors(((b + BLOCK - 1) // BLOCK) if b else 1, count)
+        self.block = vectors64(((b + BLOCK - 1) // BLOCK) if b else 1, count)
         if rings is not None:
             centre = np.zeros((count, 3, 3))
             centre[:, POSITION, 2] = rings.z_center
@@ -335,26 +338,26 @@ class PebbleRings(Rings):
 
     @staticmethod
     @ti.func
-    def advance(pv: V2, rv: V2, sv: V2, rev: I2, pebble_offset: V1, ring_mass: F1, motion: F1, ball_count: ti.i32,
-                ring_count: ti.i32, per_ring: ti.i32, control: F1, drive: V1, alpha: ti.f64, dt: ti.f64,
-                serial: ti.template()):
+    def advance(px: P2, pv: V2, rv: P2, sv: V2, rev: I2, pebble_offset: P1, ring_mass: R1, motion: F1,
+                ball_count: ti.i32, ring_count: ti.i32, per_ring: ti.i32, control: F1, drive: P1, alpha: ti.f64,
+                dt: ti.f64, serial: ti.template()):
         ti.loop_config(serialize=serial)
         for r in range(ring_count):
-            force = vec3(0.0)
+            force = pos3(0.0)
             for p in range(r * per_ring, (r + 1) * per_ring):
                 q = ball_count + p
                 for k in range(rev[q, 0]):
                     force += sv[rev[q, 1 + k], SLOT_FORCE]
             move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], drive[r], alpha, dt)
-        max_displacement_sq = 0.0
+        max_displacement_sq = ti.f64(0.0)
         ti.loop_config(serialize=serial)
         for p in range(ring_count * per_ring):
             q = ball_count + p
             r = p // per_ring
             x = rv[r, POSITION] + pebble_offset[p]
-            pv[X, q] = x
-            pv[VEL, q] = rv[r, VELOCITY]
-            ti.atomic_max(max_displacement_sq, (x - pv[REF, q]).norm_sqr())
+            px[X, q] = x
+            pv[VEL, q] = ti.cast(rv[r, VELOCITY], float)
+            ti.atomic_max(max_displacement_sq, (x - px[REF, q]).norm_sqr())
         motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
 
 
@@ -385,9 +388,9 @@ class SmoothRings(Rings):
 
     @staticmethod
     @ti.func
-    def ball_contacts(law_key: ti.template(), params: F2, rv: V2, bv: V2, bi: I2, ring_mass: F1, ring_count: ti.i32,
-                      height: ti.f64, inner_radius: ti.f64, dt: ti.f64, i: ti.i32, xi: vec3, vi: vec3, wi: vec3,
-                      ri: ti.f64, mi: ti.f64, force: ti.template(), torque: ti.template()):
+    def ball_contacts(law_key: ti.template(), params: R2, rv: P2, bv: V2, bi: I2, ring_mass: R1, ring_count: ti.i32,
+                      height: ti.f64, inner_radius: ti.f64, dt: float, i: ti.i32, xi: pos3, vi: vec3, wi: vec3,
+                      ri: float, mi: float, force: ti.template(), torque: ti.template()):
         k = ti.max(0, ti.min(ring_count - 1, ti.cast(ti.floor(xi[2] / height), ti.i32)))
         if bi[i, RING] != k:  # moved to another ring: a new contact surface
             bi[i, RING] = k
@@ -395,16 +398,16 @@ class SmoothRings(Rings):
             bv[i, ROLL] = vec3(0.0)
             bi[i, ACTIVE] = 0
             bv[i, FORCE] = vec3(0.0)
-        planar = vec3(xi[0] - rv[k, POSITION][0], xi[1] - rv[k, POSITION][1], 0.0)
+        planar = pos3(xi[0] - rv[k, POSITION][0], xi[1] - rv[k, POSITION][1], 0.0)
         rho = planar.norm()
-        overlap = ri + rho - inner_radius
+        overlap = ti.cast(ri + rho - inner_radius, float)
         if rho <= 0.0:
             overlap = -1.0
         was_active = bi[i, ACTIVE]
         if overlap > 0.0 or was_active == 1:
-            outward = planar / ti.max(rho, 1e-300)
+            outward = ti.cast(planar / ti.max(rho, 1e-300), float)
             arm = (ri - 0.5 * overlap) * outward
-            rel_velocity = vi + wi.cross(arm) - rv[k, VELOCITY]
+            rel_velocity = vi + wi.cross(arm) - ti.cast(rv[k, VELOCITY], float)
             r = laws.evaluate(ti.static(laws.family_laws(law_key)[BALL_PEBBLE]), params, BALL_PEBBLE, -1.0, ri, ring_mass[k], mi, overlap, -outward, rel_velocity,
                               wi, 0.5 * wi, bv[i, SHEAR], bv[i, ROLL], was_active, dt)
             bv[i, SHEAR] = r.shear_spring
@@ -416,19 +419,19 @@ class SmoothRings(Rings):
 
     @staticmethod
     @ti.func
-    def advance(rv: V2, bv: V2, bi: I2, block: V2, ring_mass: F1, ball_count: ti.i32, ring_count: ti.i32,
-                control: F1, drive: V1, alpha: ti.f64, dt: ti.f64):
+    def advance(rv: P2, bv: V2, bi: I2, block: P2, ring_mass: R1, ball_count: ti.i32, ring_count: ti.i32,
+                control: F1, drive: P1, alpha: ti.f64, dt: ti.f64):
         blocks = (ball_count + BLOCK - 1) // BLOCK
         for pair in range(blocks * ring_count):
             b = pair // ring_count
             r = pair % ring_count
-            partial = vec3(0.0)
+            partial = pos3(0.0)
             for i in range(b * BLOCK, ti.min(ball_count, (b + 1) * BLOCK)):
                 if bi[i, RING] == r:
                     partial -= bv[i, FORCE]
             block[b, r] = partial
         for r in range(ring_count):
-            force = vec3(0.0)
+            force = pos3(0.0)
             for b in range(blocks):
                 force += block[b, r]
             move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], drive[r], alpha, dt)
@@ -447,7 +450,7 @@ class CapGrips:
     velocity (plus the control's grip_shift of the cap: while the generate stage holds a
     cap's plane in front of its grips, so that no ball is caught between grips as it grows,
     the plane sits `thickness` into the specimen and the shift keeps the grips where they
-    will be). ``load`` (F, 2) vec3, summed by `grip_loads` when the servo or a record
+    will be). ``load`` (F, 2) vec3 f64, summed by `grip_loads` when the servo or a record
     reads it: [0] the force of the balls on each facet's
     grips [N] (summed through the reverse list, deterministic), [1] x: the
     summed normal stiffness of its active grip contacts (the ball-facet law's
@@ -458,7 +461,7 @@ class CapGrips:
     name = "grips"
 
     def __init__(self, model):
-        self.load = vectors(max(model.facet_count, 1), 2)
+        self.load = vectors64(max(model.facet_count, 1), 2)
 
     def views(self) -> dict:
         return {"grip_load": View(self.load)}
@@ -468,20 +471,20 @@ class CapGrips:
 
     @staticmethod
     @ti.func
-    def advance(pv: V2, fg: V2, facet_velocity: V1, grip_shift: V1, grip_offset: V1, grip_cap: I1, motion: F1,
-                grip_start: ti.i32, grip_count: ti.i32, serial: ti.template()):
+    def advance(px: P2, pv: V2, fg: P2, facet_velocity: P1, grip_shift: P1, grip_offset: P1, grip_cap: I1,
+                motion: F1, grip_start: ti.i32, grip_count: ti.i32, serial: ti.template()):
         """Each grip to its cap's point plus its offset, with the cap's velocity. Their loads are not
         needed to move them (the caps move as the stages say): `grip_loads` sums them when asked."""
-        max_displacement_sq = 0.0
-        max_speed_sq = 0.0
+        max_displacement_sq = ti.f64(0.0)
+        max_speed_sq = ti.f64(0.0)
         ti.loop_config(serialize=serial)
         for g in range(grip_count):
             q = grip_start + g
             f = grip_cap[g]
             x = fg[f, POINT] + grip_shift[f] + grip_offset[g]
-            pv[X, q] = x
-            pv[VEL, q] = facet_velocity[f]
-            ti.atomic_max(max_displacement_sq, (x - pv[REF, q]).norm_sqr())
+            px[X, q] = x
+            pv[VEL, q] = ti.cast(facet_velocity[f], float)
+            ti.atomic_max(max_displacement_sq, (x - px[REF, q]).norm_sqr())
             ti.atomic_max(max_speed_sq, facet_velocity[f].norm_sqr())
         motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
         motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
@@ -493,15 +496,15 @@ def grip_loads_kernel(law_key: str):
     law = laws.family_laws(law_key)[BALL_FACET]
 
     @ti.kernel
-    def grip_loads(ps: F2, params: F2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: V2, grip_start: ti.i32,
+    def grip_loads(ps: R2, params: R2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: P2, grip_start: ti.i32,
                    grip_count: ti.i32, facet_count: ti.i32):
         """CapGrips.load from the last step's slot loads (launched by the servo's and the records' reads,
         not by every step): the force of the balls on each facet's grips, and the summed normal stiffness
         (the ball-facet law's kn) and number of their active contacts."""
         for f in range(facet_count):  # a few facets: one thread each, its grips in index order
-            force = vec3(0.0)
-            stiffness = 0.0
-            contacts = 0.0
+            force = pos3(0.0)
+            stiffness = ti.f64(0.0)
+            contacts = ti.f64(0.0)
             for g in range(grip_count):
                 if grip_cap[g] == f:
                     q = grip_start + g
@@ -514,7 +517,7 @@ def grip_loads_kernel(law_key: str):
                                                                   ps[MASS, i], ps[MASS, q]).kn
                             contacts += 1.0
             load[f, 0] = force
-            load[f, 1] = vec3(stiffness, contacts, 0.0)
+            load[f, 1] = pos3(stiffness, contacts, 0.0)
 
     return grip_loads
 

@@ -15,7 +15,8 @@ import taichi as ti
 
 from tdem.solver import periodic
 from tdem.solver.boundaries import damped
-from tdem.solver.storage import GRAVITY, BALL_FORCE, BALL_TORQUE, F1, F2, I2, INERTIA, MASS, NET_FORCE, RADIUS, REF, V2, W, X
+from tdem.solver.storage import (GRAVITY, BALL_FORCE, BALL_TORQUE, F1, I2, INERTIA, MASS, NET_FORCE, P2, R2, RADIUS,
+                                 REF, V2, W, X)
 from tdem.solver.storage import V as VEL
 from tdem.solver.neighbors import FORCE, TORQUE
 
@@ -23,12 +24,13 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def gather_and_integrate(cell_kind: ti.template(), pv: V2, ps: F2, sv: V2, rev: I2, motion: F1, control: F1,
-                         ball_count: ti.i32, alpha: ti.f64, dt: ti.f64):
+def gather_and_integrate(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sv: V2, rev: I2, motion: F1,
+                         control: F1, ball_count: ti.i32, alpha: float, dt: ti.f64):
     """Sum each ball's loads in a fixed order (own sums, then its reverse slots ascending), then integrate it.
 
     In a periodic cell (``cell_kind``) v is the velocity relative to the cell's affine field, which
-    carries the ball along too (tdem.solver.periodic): damping acts on v alone.
+    carries the ball along too (tdem.solver.periodic): damping acts on v alone. Loads and velocities
+    are of the real type, positions f64: x += v dt in f64.
 
     pv[NET_FORCE, j] <- undamped resultant incl. gravity [N] (unbalanced-force measures).
     motion[0] <- max displacement since the last rebuild [m] (rebuild trigger),
@@ -36,8 +38,8 @@ def gather_and_integrate(cell_kind: ti.template(), pv: V2, ps: F2, sv: V2, rev: 
     """
     # Kernel-scope maxima: Taichi keeps a thread-local copy per worker (no
     # contended atomics), and a max does not depend on order.
-    max_displacement_sq = 0.0
-    max_speed_sq = 0.0
+    max_displacement_sq = ti.f64(0.0)
+    max_speed_sq = ti.f64(0.0)
     for j in range(ball_count):
         gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
         force = pv[BALL_FORCE, j]
@@ -51,27 +53,27 @@ def gather_and_integrate(cell_kind: ti.template(), pv: V2, ps: F2, sv: V2, rev: 
         pv[NET_FORCE, j] = force
         v = pv[VEL, j] + damped(force, pv[VEL, j], alpha) / mass * dt
         w = pv[W, j] + damped(torque, pv[W, j], alpha) / ps[INERTIA, j] * dt
-        x = pv[X, j] + v * dt
+        x = px[X, j] + v * dt
         if ti.static(cell_kind):
-            x += periodic.affine_velocity(control, pv[X, j][2]) * dt
-        pv[VEL, j] = v
-        pv[W, j] = w
-        pv[X, j] = x
-        ti.atomic_max(max_displacement_sq, (x - pv[REF, j]).norm_sqr())
+            x += periodic.affine_velocity(control, px[X, j][2]) * dt
+        pv[VEL, j] = ti.cast(v, float)
+        pv[W, j] = ti.cast(w, float)
+        px[X, j] = x
+        ti.atomic_max(max_displacement_sq, (x - px[REF, j]).norm_sqr())
         ti.atomic_max(max_speed_sq, v.norm_sqr())
     motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
     motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
 
 
 @ti.kernel
-def copy_positions(pv: V2, count: ti.i32):
-    """pv[REF] <- pv[X] (at a rebuild)."""
+def copy_positions(px: P2, count: ti.i32):
+    """px[REF] <- px[X] (at a rebuild)."""
     for i in range(count):
-        pv[REF, i] = pv[X, i]
+        px[REF, i] = px[X, i]
 
 
 @ti.kernel
-def scale_radii_and_calm(pv: V2, ps: F2, ball_count: ti.i32, factor: ti.f64):
+def scale_radii_and_calm(pv: V2, ps: R2, ball_count: ti.i32, factor: float):
     """Radius expansion step: r *= factor (mass and inertia follow), velocities zeroed."""
     for i in range(ball_count):
         ps[RADIUS, i] *= factor

@@ -33,7 +33,8 @@ class Launcher:
         for name, parameter in parameters.items():
             kind = parameter.annotation
             if isinstance(kind, ti.types.ndarray_type.NdarrayType):
-                symbols.append(ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, dtype=kind.dtype, ndim=kind.ndim))
+                dtype = ti.lang.impl.get_runtime().default_fp if kind.dtype is float else kind.dtype  # the real type
+                symbols.append(ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, dtype=dtype, ndim=kind.ndim))
             elif kind in (ti.i32, ti.f64, ti.f32, ti.i64):
                 symbols.append(ti.graph.Arg(ti.graph.ArgKind.SCALAR, name, dtype=kind))
             else:
@@ -84,8 +85,8 @@ def read_vector(array, *index):
 
 # No `from __future__ import annotations` in this module: Taichi reads kernel annotations as objects.
 @ti.kernel
-def set_vector(array: ti.types.ndarray(dtype=ti.math.vec3, ndim=1), index: ti.i32, x: ti.f64, y: ti.f64,
-               z: ti.f64):
-    """array[index] = (x, y, z) (the Control's per-facet vectors; launch it through ``launcher``)."""
+def set_vector(array: ti.types.ndarray(dtype=ti.types.vector(3, ti.f64), ndim=1), index: ti.i32, x: ti.f64,
+               y: ti.f64, z: ti.f64):
+    """array[index] = (x, y, z) (the Control's per-facet f64 vectors; launch it through ``launcher``)."""
     for _ in range(1):
-        array[index] = ti.math.vec3(x, y, z)
+        array[index] = ti.types.vector(3, ti.f64)(x, y, z)

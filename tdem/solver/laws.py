@@ -8,6 +8,9 @@ Sign convention (model.md Formulas, notation): the contact normal ``n`` points
 from piece 1 to piece 2; the returned force and moment act on piece 2, and
 their negatives on piece 1. Relative motion is that of piece 2 with respect to
 piece 1 at the contact point.
+
+Every quantity is of the run's real type (``float``, ``vec3``: f64, or f32 in mixed precision,
+tdem.solver.storage).
 """
 
 
@@ -18,27 +21,35 @@ import taichi as ti
 
 vec3 = ti.math.vec3
 
-# Per-contact constants, computed once per pair (kn, ks, damping, limits).
-ContactConstants = ti.types.struct(
-    kn=ti.f64,  # normal stiffness [N/m]
-    ks=ti.f64,  # shear stiffness [N/m]
-    cn=ti.f64,  # normal dashpot coefficient [N s/m]
-    cs=ti.f64,  # shear dashpot coefficient [N s/m]
-    fric=ti.f64,  # Coulomb friction coefficient [-]
-    kr=ti.f64,  # rolling stiffness [N m/rad]
-    rr_limit=ti.f64,  # rolling moment limit per unit spring normal force, mu_r * Rbar [m]
-    dp_mode=ti.i32,  # PFC dp_mode 0..3
-)
+def define_types() -> None:
+    """(Re)make ContactConstants and ContactResult in the run's real type. A struct's scalar fields
+    take Taichi's default float type when the struct type is made, not when a kernel compiles, so
+    tdem.solver.runtime.init calls this after ti.init; kernels look the names up when they compile.
+    The functions below take and return them unannotated for the same reason."""
+    global ContactConstants, ContactResult
+    # Per-contact constants, computed once per pair (kn, ks, damping, limits).
+    ContactConstants = ti.types.struct(
+        kn=float,  # normal stiffness [N/m]
+        ks=float,  # shear stiffness [N/m]
+        cn=float,  # normal dashpot coefficient [N s/m]
+        cs=float,  # shear dashpot coefficient [N s/m]
+        fric=float,  # Coulomb friction coefficient [-]
+        kr=float,  # rolling stiffness [N m/rad]
+        rr_limit=float,  # rolling moment limit per unit spring normal force, mu_r * Rbar [m]
+        dp_mode=ti.i32,  # PFC dp_mode 0..3
+    )
+    # What the law returns: load on piece 2 and the new history.
+    ContactResult = ti.types.struct(
+        force=vec3,  # total contact force on piece 2 [N]
+        moment=vec3,  # rolling-resistance moment on piece 2 [N m]
+        shear_spring=vec3,  # new linear shear force (history) [N]
+        roll_moment=vec3,  # new rolling moment (history) [N m]
+        normal_spring=float,  # linear normal force F_n^l >= 0 [N]
+        sliding=ti.i32,  # 1 when the Coulomb limit was reached this step
+    )
 
-# What the law returns: load on piece 2 and the new history.
-ContactResult = ti.types.struct(
-    force=vec3,  # total contact force on piece 2 [N]
-    moment=vec3,  # rolling-resistance moment on piece 2 [N m]
-    shear_spring=vec3,  # new linear shear force (history) [N]
-    roll_moment=vec3,  # new rolling moment (history) [N m]
-    normal_spring=ti.f64,  # linear normal force F_n^l >= 0 [N]
-    sliding=ti.i32,  # 1 when the Coulomb limit was reached this step
-)
+
+define_types()  # at import, before ti.init: f32 scalars, until runtime.init makes them again
 
 
 # Rows of the family table: the three contact families of the paper's Table 1.
@@ -69,8 +80,8 @@ def with_derived(params):
 
 
 @ti.func
-def rrlinear_constants(params: ti.template(), family: ti.i32, radius_1: ti.f64, radius_2: ti.f64,
-                       mass_1: ti.f64, mass_2: ti.f64) -> ContactConstants:
+def rrlinear_constants(params: ti.template(), family: ti.i32, radius_1: float, radius_2: float,
+                       mass_1: float, mass_2: float):
     """Deformability method and rrlinear constants for one pair.
 
     ``radius_1 <= 0`` marks piece 1 as a facet (zero curvature) and
@@ -105,7 +116,7 @@ def rrlinear_constants(params: ti.template(), family: ti.i32, radius_1: ti.f64, 
 
 
 @ti.func
-def carry_into_plane(stored: vec3, normal: vec3, twist_angle: ti.f64) -> vec3:
+def carry_into_plane(stored: vec3, normal: vec3, twist_angle: float) -> vec3:
     """Rotate a stored tangential vector into the current contact plane.
 
     The contact plane turns with the normal and spins with the pair's mean
@@ -129,7 +140,7 @@ def carry_into_plane(stored: vec3, normal: vec3, twist_angle: ti.f64) -> vec3:
 
 
 @ti.func
-def linear_normal(c: ContactConstants, overlap: ti.f64, normal_speed: ti.f64):
+def linear_normal(c, overlap: float, normal_speed: float):
     """Linear spring and dashpot: (spring force F_n^l >= 0, dashpot force) [N]; dp_mode 1/3 allow no tension."""
     spring = c.kn * overlap
     damping = -c.cn * normal_speed
@@ -139,8 +150,8 @@ def linear_normal(c: ContactConstants, overlap: ti.f64, normal_speed: ti.f64):
 
 
 @ti.func
-def coulomb_tangential(c: ContactConstants, normal: vec3, shear_velocity: vec3, normal_spring: ti.f64,
-                       shear_old: vec3, twist_angle: ti.f64, active_fraction: ti.f64, dt: ti.f64):
+def coulomb_tangential(c, normal: vec3, shear_velocity: vec3, normal_spring: float,
+                       shear_old: vec3, twist_angle: float, active_fraction: float, dt: float):
     """Incremental linear shear spring capped at fric x F_n^l, with a shear dashpot.
 
     Returns (new shear spring force = history, dashpot force, 1 when sliding).
@@ -160,8 +171,8 @@ def coulomb_tangential(c: ContactConstants, normal: vec3, shear_velocity: vec3, 
 
 
 @ti.func
-def linear_rolling(c: ContactConstants, normal: vec3, rel_spin: vec3, normal_spring: ti.f64, roll_old: vec3,
-                   twist_angle: ti.f64, dt: ti.f64) -> vec3:
+def linear_rolling(c, normal: vec3, rel_spin: vec3, normal_spring: float, roll_old: vec3,
+                   twist_angle: float, dt: float) -> vec3:
     """Rolling spring kr on the bend part of the relative rotation, capped at mu_r Rbar F_n^l; no twist, no dashpot."""
     rel_rotation = rel_spin * dt
     bend = rel_rotation - rel_rotation.dot(normal) * normal
@@ -175,8 +186,8 @@ def linear_rolling(c: ContactConstants, normal: vec3, rel_spin: vec3, normal_spr
 
 
 @ti.func
-def rrlinear(c: ContactConstants, overlap: ti.f64, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
-             mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: ti.f64) -> ContactResult:
+def rrlinear(c, overlap: float, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
+             mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: float):
     """PFC linear rolling-resistance law (rrlinear, lin_mode 0) for one step.
 
     overlap [m] > 0 in contact; normal: unit, piece 1 -> piece 2; rel_velocity
@@ -247,9 +258,9 @@ def one_listed_law(key: str) -> bool:
 
 
 @ti.func
-def evaluate(law: ti.template(), params: ti.template(), family: ti.i32, radius_1: ti.f64, radius_2: ti.f64,
-             mass_1: ti.f64, mass_2: ti.f64, overlap: ti.f64, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
-             mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: ti.f64) -> ContactResult:
+def evaluate(law: ti.template(), params: ti.template(), family: ti.i32, radius_1: float, radius_2: float,
+             mass_1: float, mass_2: float, overlap: float, normal: vec3, rel_velocity: vec3, rel_spin: vec3,
+             mean_spin: vec3, shear_old: vec3, roll_old: vec3, was_active: ti.i32, dt: float):
     """One contact of any piece pair for one step: the law's result in contact, zero load and
     cleared history (the contact is lost) otherwise. ``law`` is a LAWS entry."""
     result = ContactResult(force=vec3(0.0), moment=vec3(0.0), shear_spring=vec3(0.0), roll_moment=vec3(0.0),

@@ -83,8 +83,8 @@ class Model:
         self.pebble_count = len(rings.pebble_ring) if rings is not None else 0
         self.ring_count = rings.count if rings is not None else 0
         self.pebbles_per_ring = self.pebble_count // self.ring_count if self.ring_count else 0
-        self.pebble_offset = storage.vectors(self.pebble_count)
-        self.ring_mass = storage.scalars(ti.f64, self.ring_count)
+        self.pebble_offset = storage.vectors64(self.pebble_count)
+        self.ring_mass = storage.scalars(float, self.ring_count)
         if rings is not None:
             storage.load(self.pebble_offset, rings.pebble_offset)
             storage.load(self.ring_mass, rings.mass)
@@ -92,7 +92,7 @@ class Model:
         self.grips = grips
         self.grip_start = self.ball_count + self.pebble_count
         self.grip_count = grips.count if grips is not None else 0
-        self.grip_offset = storage.vectors(self.grip_count)
+        self.grip_offset = storage.vectors64(self.grip_count)
         self.grip_cap = storage.scalars(ti.i32, self.grip_count)
         if grips is not None:
             storage.load(self.grip_offset, grips.offset)

@@ -32,7 +32,7 @@ import numpy as np
 import taichi as ti
 
 from tdem.solver.launch import read
-from tdem.solver.storage import RADIUS, F1, F2, I1, I2, V2, X, View, scalars, vectors
+from tdem.solver.storage import RADIUS, F1, I1, I2, P2, R2, V2, X, View, pos3, scalars, vectors
 
 vec3 = ti.math.vec3
 ivec3 = ti.math.ivec3
@@ -60,7 +60,7 @@ class ContactSlots:
 
     start: (B + 1,) i32, ball i's row begins at slot start[i]; count: (B,) i32 partners listed in
     it (slots start[i] + count[i] .. start[i + 1] - 1 are unused and cleared); sv: (C, 4) vec3
-    f64: [SHEAR] linear shear force [N], [ROLL] rolling moment [N m], [FORCE] contact force on
+    of the real type: [SHEAR] linear shear force [N], [ROLL] rolling moment [N m], [FORCE] contact force on
     the partner [N], [TORQUE] moment on the partner about its centre [N m]; si: (C, 3) i32:
     [PARTNER] particle index, [ACTIVE] 1 while in contact, [OWNER] the row's ball. C is the
     capacity. The attributes named after each quantity are host views (shear, roll, force,
@@ -224,14 +224,14 @@ def exclusive_scan(values: ti.template(), n: ti.i32, block_offset: ti.template()
 
 
 @ti.kernel
-def bounding_box(pv: V2, particle_count: ti.i32, box: F1):
-    """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres (pv[X, :])."""
+def bounding_box(px: P2, particle_count: ti.i32, box: F1):
+    """box = (xmin, ymin, zmin, xmax, ymax, zmax) [m] of the particle centres (px[X, :])."""
     # Kernel-scope extremes: Taichi keeps a copy per worker and combines them after the loop
     # (atomics on box itself contend for one cache line across the threads: 3.3 ms at 50,000 balls).
-    xmin, ymin, zmin = 1e300, 1e300, 1e300
-    xmax, ymax, zmax = -1e300, -1e300, -1e300
+    xmin, ymin, zmin = ti.f64(1e300), ti.f64(1e300), ti.f64(1e300)
+    xmax, ymax, zmax = ti.f64(-1e300), ti.f64(-1e300), ti.f64(-1e300)
     for i in range(particle_count):
-        x = pv[X, i]
+        x = px[X, i]
         ti.atomic_min(xmin, x[0])
         ti.atomic_min(ymin, x[1])
         ti.atomic_min(zmin, x[2])
@@ -243,7 +243,7 @@ def bounding_box(pv: V2, particle_count: ti.i32, box: F1):
 
 
 @ti.func
-def cell_coords(x: vec3, origin: vec3, cell_size: ti.f64, dims: ivec3) -> ivec3:
+def cell_coords(x: pos3, origin: pos3, cell_size: ti.f64, dims: ivec3) -> ivec3:
     cell = ti.cast(ti.floor((x - origin) / cell_size), ti.i32)
     return ti.math.clamp(cell, 0, dims - 1)
 
@@ -254,14 +254,14 @@ def cell_index(cell: ivec3, dims: ivec3) -> ti.i32:
 
 
 @ti.kernel
-def bin_particles(pv: V2, particle_count: ti.i32, cell_count: ti.i32, origin: vec3, cell_size: ti.f64,
+def bin_particles(px: P2, particle_count: ti.i32, cell_count: ti.i32, origin: pos3, cell_size: ti.f64,
                   dims: ivec3, cell_of: I1, cell_start: I1, cell_fill: I1, block_offset: I1, cell_particles: I1):
     """Counting sort of particles by cell; ascending particle index within a cell."""
     for c in range(cell_count):
         cell_start[c] = 0
         cell_fill[c] = 0
     for i in range(particle_count):
-        flat = cell_index(cell_coords(pv[X, i], origin, cell_size, dims), dims)
+        flat = cell_index(cell_coords(px[X, i], origin, cell_size, dims), dims)
         cell_of[i] = flat
         ti.atomic_add(cell_start[flat], 1)
     exclusive_scan(cell_start, cell_count, block_offset)
@@ -300,13 +300,13 @@ def cell_row_span(home: ivec3, dy: ti.i32, dz: ti.i32, dims: ivec3, cell_start: 
 
 
 @ti.kernel
-def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
+def count_rows(px: P2, ps: R2, ball_count: ti.i32, skin: ti.f64, origin: pos3, cell_size: ti.f64, dims: ivec3,
                cell_start: I1, cell_particles: I1, start: I1, block_offset: I1, found: I2):
     """start <- each row's room: the partners q > i within (1 + COUNT_MARGIN) (r_i + r_q + skin),
     placed by an exclusive prefix sum (start[ball_count] = slots needed); found[i, :room] <- those
     partners in the order found, for a room of at most FOUND_PER_BALL."""
     for i in range(ball_count):
-        xi = pv[X, i]
+        xi = px[X, i]
         ri = ps[RADIUS, i]
         home = cell_coords(xi, origin, cell_size, dims)
         n = 0
@@ -314,8 +314,8 @@ def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, c
             first, end = cell_row_span(home, dy, dz, dims, cell_start)
             for s in range(first, end):
                 q = cell_particles[s]
-                cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + COUNT_MARGIN)
-                if q > i and (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+                cutoff = (ri + ps[RADIUS, q] + skin) * ti.f64(1.0 + COUNT_MARGIN)
+                if q > i and (px[X, q] - xi).norm_sqr() < cutoff * cutoff:
                     if n < FOUND_PER_BALL:
                         found[i, n] = q
                     n += 1
@@ -324,14 +324,14 @@ def count_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, c
 
 
 @ti.func
-def place_partner(pv: ti.template(), ps: ti.template(), skin: ti.f64, i: ti.i32, xi: vec3, ri: ti.f64, q: ti.i32,
+def place_partner(px: ti.template(), ps: ti.template(), skin: ti.f64, i: ti.i32, xi: pos3, ri: float, q: ti.i32,
                   base: ti.i32, room: ti.i32, n: ti.i32, old_start: ti.template(), old_count: ti.template(),
                   old_sv: ti.template(), old_si: ti.template(), sv: ti.template(), si: ti.template(),
                   short: ti.template()) -> ti.i32:
     """fill_rows for one candidate q of ball i: when within r_i + r_q + skin, write it to slot base + n
     with the history the old row held for it; return the row's new length."""
     cutoff = ri + ps[RADIUS, q] + skin
-    if (pv[X, q] - xi).norm_sqr() < cutoff * cutoff:
+    if (px[X, q] - xi).norm_sqr() < cutoff * cutoff:
         if n < room:
             write_slot(base + n, i, q, old_start, old_count, old_sv, old_si, sv, si)
             n += 1
@@ -358,7 +358,7 @@ def write_slot(slot: ti.i32, i: ti.i32, q: ti.i32, old_start: ti.template(), old
 
 
 @ti.kernel
-def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, cell_size: ti.f64, dims: ivec3,
+def fill_rows(px: P2, ps: R2, ball_count: ti.i32, skin: ti.f64, origin: pos3, cell_size: ti.f64, dims: ivec3,
               cell_start: I1, cell_particles: I1, found: I2, old_start: I1, old_count: I1, old_sv: V2, old_si: I2,
               start: I1, count: I1, sv: V2, si: I2, short: I1):
     """Write each ball's row (rows placed by count_rows): partners q > i within r_i + r_q + skin,
@@ -373,14 +373,14 @@ def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, ce
     # SPIR-V backends (seen on Mesa's CPU Vulkan driver) lost the rows' count[i] writes.
     short[0] = 0
     for i in range(ball_count):
-        xi = pv[X, i]
+        xi = px[X, i]
         ri = ps[RADIUS, i]
         base = start[i]
         room = start[i + 1] - base
         n = 0
         if room <= FOUND_PER_BALL:
             for c in range(room):
-                n = place_partner(pv, ps, skin, i, xi, ri, found[i, c], base, room, n, old_start, old_count,
+                n = place_partner(px, ps, skin, i, xi, ri, found[i, c], base, room, n, old_start, old_count,
                                   old_sv, old_si, sv, si, short)
         else:
             home = cell_coords(xi, origin, cell_size, dims)
@@ -389,7 +389,7 @@ def fill_rows(pv: V2, ps: F2, ball_count: ti.i32, skin: ti.f64, origin: vec3, ce
                 for s in range(first, end):
                     q = cell_particles[s]
                     if q > i:
-                        n = place_partner(pv, ps, skin, i, xi, ri, q, base, room, n, old_start, old_count,
+                        n = place_partner(px, ps, skin, i, xi, ri, q, base, room, n, old_start, old_count,
                                           old_sv, old_si, sv, si, short)
         count[i] = n
         for slot in range(base + n, base + room):
@@ -446,9 +446,9 @@ class NeighborSearch:
         self.found = None  # count_rows' candidates for fill_rows, (balls, FOUND_PER_BALL)
         self.rebuild_count = 0
 
-    def layout(self, pv) -> tuple[np.ndarray, float, np.ndarray]:
+    def layout(self, px) -> tuple[np.ndarray, float, np.ndarray]:
         """(origin (3,) [m], cell size [m], cells per axis (3,)) of the grid for the positions now."""
-        bounding_box(pv, self.particle_count, self._box)
+        bounding_box(px, self.particle_count, self._box)
         box = self._box.to_numpy()
         if not np.all(np.isfinite(box)):
             raise FloatingPointError("particle positions are not finite")
@@ -457,22 +457,22 @@ class NeighborSearch:
         dims = np.maximum(np.floor(extent / cell_size).astype(np.int64) + 1, 1)
         return box[:3], cell_size, dims
 
-    def rebuild(self, pv, ps, ball_count: int, slots: ContactSlots, reverse: ReverseList,
+    def rebuild(self, px, ps, ball_count: int, slots: ContactSlots, reverse: ReverseList,
                 layout: tuple | None = None) -> tuple[ContactSlots, ReverseList]:
         """Rebuild ``slots`` in place (history carried over) and its reverse list; return them, or
         larger ones where they overflowed.
 
-        pv, ps: the State's packed particle vectors and scalars (positions pv[X, :], radii ps[RADIUS, :]);
-        layout: ``layout(pv)`` when the caller has it already.
+        px, ps: the State's positions (px[X, :]) and packed particle scalars (radii ps[RADIUS, :]);
+        layout: ``layout(px)`` when the caller has it already.
         """
-        origin, cell_size, dims = self.layout(pv) if layout is None else layout
+        origin, cell_size, dims = self.layout(px) if layout is None else layout
         cell_count = int(np.prod(dims))
         if self.grid is None or self.grid.cell_count < cell_count:
             self.grid = CellGrid(self.particle_count, max(cell_count, 2 * (self.grid.cell_count if self.grid else 0)))
         grid = self.grid
-        o = ti.math.vec3(*origin)
+        o = pos3(*origin)
         d = ti.math.ivec3(*dims.tolist())
-        bin_particles(pv, self.particle_count, cell_count, o, cell_size, d, grid.cell_of, grid.cell_start,
+        bin_particles(px, self.particle_count, cell_count, o, cell_size, d, grid.cell_of, grid.cell_start,
                       grid.cell_fill, grid.block_offset, grid.cell_particles)
         if self.stash is None or self.stash.capacity != slots.capacity:
             self.stash = HistoryStash(ball_count, slots.capacity)
@@ -483,7 +483,7 @@ class NeighborSearch:
             self._row_blocks = scalars(ti.i32, _blocks(ball_count) + 1)
         if self.found is None or self.found.shape[0] < ball_count:
             self.found = scalars(ti.i32, ball_count, FOUND_PER_BALL)
-        grid_args = (pv, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles)
+        grid_args = (px, ps, ball_count, self.skin, o, cell_size, d, grid.cell_start, grid.cell_particles)
         count_rows(*grid_args, slots.start, self._row_blocks, self.found)
         needed = slots.used()
         if needed > slots.capacity:  # the stash still holds the old list

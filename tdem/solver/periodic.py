@@ -39,7 +39,7 @@ from tdem.solver.launch import launcher, read
 from tdem.solver.neighbors import (ACTIVE, COUNT_MARGIN, FORCE, OWNER, PARTNER, CellGrid, ContactSlots,
                                    HistoryStash, NeighborSearch, ReverseList, _blocks, _grown, exclusive_scan,
                                    sort_each_cell, stash_history, write_slot)
-from tdem.solver.storage import F1, F2, I1, I2, MASS, RADIUS, V1, V2, X, View, scalars, vectors
+from tdem.solver.storage import F1, F2, I1, I2, MASS, P1, P2, R2, RADIUS, V2, X, View, pos3, scalars, vectors64
 
 vec3 = ti.math.vec3
 ivec3 = ti.math.ivec3
@@ -57,26 +57,26 @@ MAX_CELLS_PER_AXIS = 256
 
 
 @ti.func
-def image_shift(code: ti.i32, cell: ti.template()) -> vec3:
+def image_shift(code: ti.i32, cell: ti.template()) -> pos3:
     """The translation of image ``code`` (module docstring) in the cell now [m]."""
     kx = code % 3 - 1
     ky = (code // 3) % 3 - 1
     kz = code // 9 - 1
-    return vec3(kx * cell[LX] + kz * cell[SX], ky * cell[LY] + kz * cell[SY], kz * cell[SZ])
+    return pos3(kx * cell[LX] + kz * cell[SX], ky * cell[LY] + kz * cell[SY], kz * cell[SZ])
 
 
 @ti.func
-def affine_velocity(control: ti.template(), z: ti.f64) -> vec3:
-    """The affine field's velocity at height z (or across a branch of z component z) [m/s]."""
-    return vec3(control[GRADIENT], control[GRADIENT + 1], control[GRADIENT + 2]) * z
+def affine_velocity(control: ti.template(), z: ti.f64) -> pos3:
+    """The affine field's velocity at height z (or across a branch of z component z) [m/s] (f64)."""
+    return pos3(control[GRADIENT], control[GRADIENT + 1], control[GRADIENT + 2]) * z
 
 
 @ti.func
-def nearest_image(d: vec3, cell: ti.template()):
+def nearest_image(d: pos3, cell: ti.template()):
     """(d + the translation of the image nearest along each edge in turn, its code) for a branch d:
     the top images first (sheared), then the sides. Unique for pairs within a third of each side."""
     kz = -ti.round(d[2] / cell[SZ])
-    e = d + kz * vec3(cell[SX], cell[SY], cell[SZ])
+    e = d + kz * pos3(cell[SX], cell[SY], cell[SZ])
     kx = -ti.round(e[0] / cell[LX])
     ky = -ti.round(e[1] / cell[LY])
     e[0] += kx * cell[LX]
@@ -97,20 +97,20 @@ def advance_cell(cell: ti.template(), control: ti.template(), dt: ti.f64):
 
 
 @ti.kernel
-def wrap_balls(pv: V2, unwrap: V1, cell: F1, ball_count: ti.i32):
+def wrap_balls(px: P2, unwrap: P1, cell: F1, ball_count: ti.i32):
     """Every ball back into [0, Lx) x [0, Ly) x [0, sz); the edges it loses are counted in unwrap.
     The third edge now becomes the rebuild trigger's reference."""
     for i in range(ball_count):
-        x = pv[X, i]
+        x = px[X, i]
         kz = ti.floor(x[2] / cell[SZ])
-        shift = kz * vec3(cell[SX], cell[SY], cell[SZ])
+        shift = kz * pos3(cell[SX], cell[SY], cell[SZ])
         x -= shift
         kx = ti.floor(x[0] / cell[LX])
         ky = ti.floor(x[1] / cell[LY])
-        side = vec3(kx * cell[LX], ky * cell[LY], 0.0)
+        side = pos3(kx * cell[LX], ky * cell[LY], 0.0)
         x -= side
-        pv[X, i] = x
-        unwrap[i] += vec3(kx, ky, kz)
+        px[X, i] = x
+        unwrap[i] += pos3(kx, ky, kz)
     ti.loop_config(serialize=True)
     for _ in range(1):
         for k in ti.static(range(3)):
@@ -126,7 +126,7 @@ class PeriodicCell:
         periodic = model.cell is not None
         self.periodic = periodic
         self.cell = scalars(ti.f64, CELL_VALUES)
-        self.unwrap = vectors(model.ball_count if periodic else 1)
+        self.unwrap = vectors64(model.ball_count if periodic else 1)
         if periodic:
             lx, ly, lz = model.cell
             self.cell.from_numpy(np.array([lx, ly, 0.0, 0.0, lz, 0.0, 0.0, lz]))
@@ -170,7 +170,7 @@ def image_shifts(codes: np.ndarray, edges: np.ndarray) -> np.ndarray:
 
 
 @ti.func
-def cell_of(x: vec3, cell_size: vec3, dims: ivec3) -> ivec3:
+def cell_of(x: pos3, cell_size: pos3, dims: ivec3) -> ivec3:
     return ti.math.clamp(ti.cast(ti.floor(x / cell_size), ti.i32), 0, dims - 1)
 
 
@@ -180,14 +180,14 @@ def flat_index(c: ivec3, dims: ivec3) -> ti.i32:
 
 
 @ti.kernel
-def bin_wrapped(pv: V2, ball_count: ti.i32, cell_count: ti.i32, cell_size: vec3, dims: ivec3, cell_of_ball: I1,
+def bin_wrapped(px: P2, ball_count: ti.i32, cell_count: ti.i32, cell_size: pos3, dims: ivec3, cell_of_ball: I1,
                 cell_start: I1, cell_fill: I1, block_offset: I1, cell_particles: I1):
     """Counting sort of the (wrapped) balls by cell; ascending index within a cell."""
     for c in range(cell_count):
         cell_start[c] = 0
         cell_fill[c] = 0
     for i in range(ball_count):
-        flat = flat_index(cell_of(pv[X, i], cell_size, dims), dims)
+        flat = flat_index(cell_of(px[X, i], cell_size, dims), dims)
         cell_of_ball[i] = flat
         ti.atomic_add(cell_start[flat], 1)
     exclusive_scan(cell_start, cell_count, block_offset)
@@ -201,8 +201,8 @@ COUNT, FILL = 0, 1  # row_partners' modes
 
 
 @ti.func
-def row_partners(mode: ti.template(), pv: ti.template(), ps: ti.template(), cell: ti.template(), i: ti.i32,
-                 skin: ti.f64, cell_size: vec3, dims: ivec3, cell_start: ti.template(), cell_particles: ti.template(),
+def row_partners(mode: ti.template(), px: ti.template(), ps: ti.template(), cell: ti.template(), i: ti.i32,
+                 skin: ti.f64, cell_size: pos3, dims: ivec3, cell_start: ti.template(), cell_particles: ti.template(),
                  base: ti.i32, room: ti.i32, old_start: ti.template(), old_count: ti.template(),
                  old_sv: ti.template(), old_si: ti.template(), sv: ti.template(), si: ti.template(),
                  image: ti.template(), short: ti.template()) -> ti.i32:
@@ -214,13 +214,13 @@ def row_partners(mode: ti.template(), pv: ti.template(), ps: ti.template(), cell
     the balls whose kz image is near x_i; the sides wrap, the top and bottom do not. A ball is
     taken in the row of its nearest image only, so no pair is listed twice.
     """
-    xi = pv[X, i]
+    xi = px[X, i]
     ri = ps[RADIUS, i]
-    margin = COUNT_MARGIN if ti.static(mode == COUNT) else 0.0
+    margin = ti.f64(COUNT_MARGIN if ti.static(mode == COUNT) else 0.0)
     n = 0
     for row in ti.static(range(3)):
         kz = row - 1
-        p = xi - kz * vec3(cell[SX], cell[SY], cell[SZ])
+        p = xi - kz * pos3(cell[SX], cell[SY], cell[SZ])
         p[0] -= ti.floor(p[0] / cell[LX]) * cell[LX]
         p[1] -= ti.floor(p[1] / cell[LY]) * cell[LY]
         home = ti.cast(ti.floor(p / cell_size), ti.i32)
@@ -234,7 +234,7 @@ def row_partners(mode: ti.template(), pv: ti.template(), ps: ti.template(), cell
                     for k in range(cell_start[c], cell_start[c + 1]):
                         q = cell_particles[k]
                         if q > i:
-                            d, code = nearest_image(pv[X, q] - xi, cell)
+                            d, code = nearest_image(px[X, q] - xi, cell)
                             cutoff = (ri + ps[RADIUS, q] + skin) * (1.0 + margin)
                             if code // 9 == row and d.norm_sqr() < cutoff * cutoff:
                                 if ti.static(mode == FILL):
@@ -248,17 +248,17 @@ def row_partners(mode: ti.template(), pv: ti.template(), ps: ti.template(), cell
 
 
 @ti.kernel
-def count_rows_periodic(pv: V2, ps: F2, cell: F1, ball_count: ti.i32, skin: ti.f64, cell_size: vec3, dims: ivec3,
+def count_rows_periodic(px: P2, ps: R2, cell: F1, ball_count: ti.i32, skin: ti.f64, cell_size: pos3, dims: ivec3,
                         cell_start: I1, cell_particles: I1, start: I1, block_offset: I1):
     """start <- each row's room (partners within (1 + COUNT_MARGIN) of their cutoff), prefix-summed."""
     for i in range(ball_count):
-        start[i] = row_partners(COUNT, pv, ps, cell, i, skin, cell_size, dims, cell_start, cell_particles, 0, 0,
-                                start, start, pv, start, pv, start, start, start)
+        start[i] = row_partners(COUNT, px, ps, cell, i, skin, cell_size, dims, cell_start, cell_particles, 0, 0,
+                                start, start, px, start, px, start, start, start)
     exclusive_scan(start, ball_count, block_offset)
 
 
 @ti.kernel
-def fill_rows_periodic(pv: V2, ps: F2, cell: F1, ball_count: ti.i32, skin: ti.f64, cell_size: vec3, dims: ivec3,
+def fill_rows_periodic(px: P2, ps: R2, cell: F1, ball_count: ti.i32, skin: ti.f64, cell_size: pos3, dims: ivec3,
                        cell_start: I1, cell_particles: I1, old_start: I1, old_count: I1, old_sv: V2, old_si: I2,
                        start: I1, count: I1, sv: V2, si: I2, image: I1, short: I1):
     """Write each ball's row (placed by count_rows_periodic) and clear its unused room
@@ -267,7 +267,7 @@ def fill_rows_periodic(pv: V2, ps: F2, cell: F1, ball_count: ti.i32, skin: ti.f6
     for i in range(ball_count):
         base = start[i]
         room = start[i + 1] - base
-        n = row_partners(FILL, pv, ps, cell, i, skin, cell_size, dims, cell_start, cell_particles, base, room,
+        n = row_partners(FILL, px, ps, cell, i, skin, cell_size, dims, cell_start, cell_particles, base, room,
                          old_start, old_count, old_sv, old_si, sv, si, image, short)
         count[i] = ti.min(n, room)
         for slot in range(base + ti.min(n, room), base + room):
@@ -299,7 +299,7 @@ class PeriodicSearch(NeighborSearch):
                              f"diameter plus the skin) along a side: a ball would meet two images of another")
         return sides / dims, dims
 
-    def rebuild_cell(self, pv, ps, cell, edges: np.ndarray, slots: ContactSlots,
+    def rebuild_cell(self, px, ps, cell, edges: np.ndarray, slots: ContactSlots,
                      reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
         """Rebuild ``slots`` (history carried over) from wrapped positions and its reverse list; return
         them, or larger ones where they overflowed."""
@@ -308,15 +308,15 @@ class PeriodicSearch(NeighborSearch):
         if self.grid is None or self.grid.cell_count < cell_count:
             self.grid = CellGrid(self.ball_count, max(cell_count, 2 * (self.grid.cell_count if self.grid else 0)))
         grid = self.grid
-        size, d = vec3(*cell_size.tolist()), ivec3(*dims.tolist())
-        bin_wrapped(pv, self.ball_count, cell_count, size, d, grid.cell_of, grid.cell_start, grid.cell_fill,
+        size, d = pos3(*cell_size.tolist()), ivec3(*dims.tolist())
+        bin_wrapped(px, self.ball_count, cell_count, size, d, grid.cell_of, grid.cell_start, grid.cell_fill,
                     grid.block_offset, grid.cell_particles)
         if self.stash is None or self.stash.capacity != slots.capacity:
             self.stash = HistoryStash(self.ball_count, slots.capacity)
         stash = self.stash
         stash_history(slots.start, slots.count, slots.sv, slots.si, self.ball_count, stash.start, stash.count,
                       stash.hv, stash.hi)
-        grid_args = (pv, ps, cell, self.ball_count, self.skin, size, d, grid.cell_start, grid.cell_particles)
+        grid_args = (px, ps, cell, self.ball_count, self.skin, size, d, grid.cell_start, grid.cell_particles)
         count_rows_periodic(*grid_args, slots.start, self._row_blocks)
         needed = slots.used()
         if needed > slots.capacity:
@@ -344,7 +344,7 @@ def cell_stress_kernel(law_key: str):
     law = laws.family_laws(law_key)[laws.BALL_BALL]
 
     @ti.kernel
-    def cell_stress(pv: V2, ps: F2, start: I1, count: I1, sv: V2, si: I2, image: I1, cell: F1, params: F2,
+    def cell_stress(px: P2, ps: R2, start: I1, count: I1, sv: V2, si: I2, image: I1, cell: F1, params: R2,
                     ball_count: ti.i32, blocks_out: F2, out: F1):
         """out[0:9] <- sum over contacts of f (x) d, f the force on the partner and d the branch from the
         row's ball to the partner's image [N m]; out[9] <- sum of kn (n_z d_z)^2 [N m^2] (the servo's
@@ -352,13 +352,13 @@ def cell_stress_kernel(law_key: str):
         blocks = (ball_count + BLOCK - 1) // BLOCK
         for b in range(blocks):
             fd = ti.Matrix.zero(ti.f64, 3, 3)
-            stiffness = 0.0
+            stiffness = ti.f64(0.0)
             for i in range(b * BLOCK, ti.min(ball_count, (b + 1) * BLOCK)):
-                xi = pv[X, i]
+                xi = px[X, i]
                 for k in range(start[i], start[i] + count[i]):
                     if si[k, ACTIVE] == 1:
                         q = si[k, PARTNER]
-                        d = pv[X, q] + image_shift(image[k], cell) - xi
+                        d = px[X, q] + image_shift(image[k], cell) - xi
                         fd += sv[k, FORCE].outer_product(d)
                         kn = ti.static(law.constants)(params, laws.BALL_BALL, ps[RADIUS, i], ps[RADIUS, q],
                                                       ps[MASS, i], ps[MASS, q]).kn
@@ -371,7 +371,7 @@ def cell_stress_kernel(law_key: str):
         ti.loop_config(serialize=True)
         for _ in range(1):  # one serial task (its locals never cross a task boundary: SPIR-V backends)
             for v in range(STRESS_VALUES):
-                total = 0.0
+                total = ti.f64(0.0)
                 for b in range(blocks):
                     total += blocks_out[b, v]
                 out[v] = total
@@ -390,7 +390,7 @@ class CellStress:
         """((3, 3) sum of f (x) d [N m], sum of kn (n_z d_z)^2 [N m^2]) of the contacts now."""
         s, m = sim.state, sim.model
         slots = s.slots
-        launcher(cell_stress_kernel(m.law_key))(s.pv, s.ps, slots.start, slots.count, slots.sv, slots.si, slots.image,
+        launcher(cell_stress_kernel(m.law_key))(s.px, s.ps, slots.start, slots.count, slots.sv, slots.si, slots.image,
                                       s.cell.cell, sim.control.params, m.ball_count, self.blocks, self.out)
         out = self.out.to_numpy()
         return out[:9].reshape(3, 3), float(out[9])

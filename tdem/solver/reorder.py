@@ -34,7 +34,7 @@ import taichi as ti
 
 from tdem.solver.launch import read
 from tdem.solver.neighbors import ACTIVE, OWNER, PARTNER, ROLL, SHEAR
-from tdem.solver.storage import I1, V2, X, scalars
+from tdem.solver.storage import I1, P2, X, scalars
 
 REORDER_MIN_BALLS = 1024  # smaller beds fit in the caches whatever their order
 MIN_PAIRS_PER_BALL = 0.5  # sparser beds (listed pairs per ball in the list being replaced) are left as they are
@@ -43,11 +43,11 @@ JUMP_FRACTION = 0.5  # ... and the order has decayed with more jumps than this f
 
 
 @ti.kernel
-def count_jumps(pv: V2, ball_count: ti.i32, jump: ti.f64, out: I1):
+def count_jumps(px: P2, ball_count: ti.i32, jump: ti.f64, out: I1):
     """out[0] <- how many consecutive balls i, i + 1 are farther apart than ``jump`` [m]."""
     out[0] = 0
     for i in range(ball_count - 1):
-        if (pv[X, i + 1] - pv[X, i]).norm_sqr() > jump * jump:
+        if (px[X, i + 1] - px[X, i]).norm_sqr() > jump * jump:
             ti.atomic_add(out[0], 1)
 
 
@@ -59,12 +59,12 @@ class Reorderer:
         self._count = scalars(ti.i32, 1)
         self.reorders = 0  # how many times this simulation moved its balls
 
-    def decayed(self, pv, slots, ball_count: int, layout) -> bool:
+    def decayed(self, px, slots, ball_count: int, layout) -> bool:
         """True when the balls should be moved into cell order before this rebuild (``slots``: the
         list it replaces)."""
         if ball_count < REORDER_MIN_BALLS or slots.used() < MIN_PAIRS_PER_BALL * ball_count:
             return False
-        count_jumps(pv, ball_count, JUMP_CELLS * layout[1], self._count)
+        count_jumps(px, ball_count, JUMP_CELLS * layout[1], self._count)
         return read(self._count, 0) > JUMP_FRACTION * (ball_count - 1)
 
     def apply(self, state, layout, permutation: np.ndarray | None = None) -> bool:
@@ -72,7 +72,7 @@ class Reorderer:
         now at permutation[d]; ``layout`` may then be None); False when they already are."""
         b = state.order.ball_count
         if permutation is None:
-            permutation = cell_order(state.pv.to_numpy()[X, :b], *layout)
+            permutation = cell_order(state.px.to_numpy()[X, :b], *layout)
         permutation = np.asarray(permutation, np.int64)
         if permutation.shape != (b,) or not np.array_equal(np.sort(permutation), np.arange(b)):
             raise ValueError(f"a ball permutation must hold each of 0 .. {b - 1} once")

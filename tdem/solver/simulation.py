@@ -22,7 +22,7 @@ import taichi as ti
 from tdem.solver import boundaries, contacts, integrate, neighbors, periodic, reorder, runtime
 from tdem.solver.launch import check_arguments, launcher, read, read_vector
 from tdem.config import Config
-from tdem.solver.storage import BALL_FORCE, BALL_TORQUE, F1, F2, I1, I2, MASS, RADIUS, V1, V2, V3, W, X
+from tdem.solver.storage import BALL_FORCE, BALL_TORQUE, F1, I1, I2, MASS, P1, P2, R1, R2, RADIUS, V2, V3, W, X
 from tdem.solver.storage import V as VEL
 from tdem.solver.model import Model, build_model
 from tdem.solver.state import Control, State
@@ -46,30 +46,30 @@ def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
 
     @ti.kernel
     def step_kernel(# the State's arrays (State.step_arguments)
-                    pv: V2, ps: F2, motion: F1, start: I1, count: I1, sv: V2, si: I2, rev: I2,
-                    fg: V2, fv: V3, fa: I2, near: I1, rv: V2, bv: V2, bi: I2, block: V2, image: I1, cell: F1,
+                    px: P2, pv: V2, ps: R2, motion: F1, start: I1, count: I1, sv: V2, si: I2, rev: I2,
+                    fg: P2, fv: V3, fa: I2, near: I1, rv: P2, bv: V2, bi: I2, block: P2, image: I1, cell: F1,
                     # the Model's (Model.step_arguments)
-                    pebble_offset: V1, ring_mass: F1, grip_offset: V1, grip_cap: I1,
+                    pebble_offset: P1, ring_mass: R1, grip_offset: P1, grip_cap: I1,
                     ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
                     grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
                     dt: ti.f64,
                     # the Control's (Control.step_arguments)
-                    facet_velocity: V1, ring_drive: V1, grip_shift: V1, params: F2, control: F1):
+                    facet_velocity: P1, ring_drive: P1, grip_shift: P1, params: R2, control: F1):
         """One time step of the whole model: contacts, gather and integration, boundary motion.
 
         Launched by name (Simulation.step_arguments: the three bundles' arguments; a graph takes
         only ndarrays and scalars), never by position.
         """
         for i in range(ball_count):
-            xi = pv[X, i]
+            xi = px[X, i]
             vi = pv[VEL, i]
             wi = pv[W, i]
             ri = ps[RADIUS, i]
             mi = ps[MASS, i]
             force = vec3(0.0)
             torque = vec3(0.0)
-            contacts.listed_contacts(law_key, periodic_cell, params, pv, ps, start, count, sv, si, image, cell, control,
-                                     ball_count, grip_start, dt, i, xi, vi, wi, ri, mi, force, torque)
+            contacts.listed_contacts(law_key, periodic_cell, params, px, pv, ps, start, count, sv, si, image, cell,
+                                     control, ball_count, grip_start, dt, i, xi, vi, wi, ri, mi, force, torque)
             boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, near, facet_velocity, facet_count, dt, i,
                                             xi, vi, wi, ri, mi, force, torque)
             if ti.static(ring_kind == boundaries.SmoothRings.kind):
@@ -80,15 +80,15 @@ def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
         # Control values are read inside the loops that use them: a kernel-scope local
         # computed from an ndarray between two loops does not reach the second loop on
         # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
-        integrate.gather_and_integrate(periodic_cell, pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
+        integrate.gather_and_integrate(periodic_cell, px, pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
         if ti.static(periodic_cell):
             periodic.advance_cell(cell, control, dt)
         boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
-        boundaries.CapGrips.advance(pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
+        boundaries.CapGrips.advance(px, pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
                                     grip_count, serial)
         if ti.static(ring_kind == boundaries.PebbleRings.kind):
-            boundaries.PebbleRings.advance(pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count, ring_count,
-                                           pebbles_per_ring, control, ring_drive, alpha, dt, serial)
+            boundaries.PebbleRings.advance(px, pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count,
+                                           ring_count, pebbles_per_ring, control, ring_drive, alpha, dt, serial)
         if ti.static(ring_kind == boundaries.SmoothRings.kind):
             boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, ring_drive,
                                            alpha, dt)
@@ -152,18 +152,18 @@ class Simulation:
         cell order if their order has decayed (tdem.solver.reorder; not with neighbors.reorder = false)."""
         s, m = self.state, self.model
         if m.periodic:  # balls wrapped into the cell first (tdem.solver.periodic)
-            periodic.wrap_balls(s.pv, s.cell.unwrap, s.cell.cell, m.ball_count)
-        layout = self.search.layout(s.pv)  # moving the balls leaves it as it is
-        if m.reorder and self.reorderer.decayed(s.pv, s.slots, m.ball_count, layout):
+            periodic.wrap_balls(s.px, s.cell.unwrap, s.cell.cell, m.ball_count)
+        layout = self.search.layout(s.px)  # moving the balls leaves it as it is
+        if m.reorder and self.reorderer.decayed(s.px, s.slots, m.ball_count, layout):
             self.reorderer.apply(s, layout)
         if m.periodic:
-            s.slots, s.reverse = self.search.rebuild_cell(s.pv, s.ps, s.cell.cell, s.cell.edges(), s.slots,
+            s.slots, s.reverse = self.search.rebuild_cell(s.px, s.ps, s.cell.cell, s.cell.edges(), s.slots,
                                                           s.reverse)
         else:
-            s.slots, s.reverse = self.search.rebuild(s.pv, s.ps, m.ball_count, s.slots, s.reverse, layout)
-        integrate.copy_positions(s.pv, m.particle_count)
+            s.slots, s.reverse = self.search.rebuild(s.px, s.ps, m.ball_count, s.slots, s.reverse, layout)
+        integrate.copy_positions(s.px, m.particle_count)
         planes = s.planes
-        boundaries.mark_near_planes(s.pv, s.ps, planes.fg, planes.fa, planes.near, m.ball_count, m.facet_count,
+        boundaries.mark_near_planes(s.px, s.ps, planes.fg, planes.fa, planes.near, m.ball_count, m.facet_count,
                                     m.skin)
         self._plane_travel = 0.0
         s.needs_rebuild = False
@@ -172,7 +172,7 @@ class Simulation:
         """Move the balls into cell order now (or into ``permutation``, device index d then holding the
         ball now at permutation[d]) and rebuild the list; False when they already were. Results are
         the same physics, not the same bits: the sums run in another order."""
-        layout = self.search.layout(self.state.pv) if permutation is None else None  # only cell order needs it
+        layout = self.search.layout(self.state.px) if permutation is None else None  # only cell order needs it
         moved = self.reorderer.apply(self.state, layout, permutation)
         if moved:
             self.rebuild()
@@ -321,7 +321,7 @@ class Simulation:
     def device_bytes(self) -> int:
         """Bytes of the solver's device arrays (state, contact list, reverse list, cell grid, boundaries)."""
         s = self.state
-        arrays = [s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
+        arrays = [s.px, s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
                   s.planes.fg, s.planes.fv, s.planes.fa, s.planes.near, s.planes.block_load, s.rings.rv, s.rings.bv,
                   s.rings.bi,
                   s.rings.block, self.model.pebble_offset, self.model.ring_mass, s.slots.image, s.cell.cell,

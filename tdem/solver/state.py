@@ -14,7 +14,7 @@ from tdem.solver import laws, storage
 from tdem.solver.boundaries import boundaries_for
 from tdem.solver.launch import launcher, set_vector
 from tdem.solver.storage import (GRAVITY, RINGS_FREE, BALL_FORCE, BALL_TORQUE, INERTIA, MASS, NET_FORCE, RADIUS, REF, V, W, X,
-                      BallOrder, View, scalars, vectors)
+                      BallOrder, View, scalars, vectors, vectors64)
 from tdem.solver.model import Model
 from tdem.solver.neighbors import INITIAL_REVERSE_CAPACITY, ContactSlots, ReverseList
 from tdem.solver.periodic import GRADIENT, PeriodicCell
@@ -24,11 +24,11 @@ from tdem.solver.periodic import GRADIENT, PeriodicCell
 class State:
     """Positions, velocities, spins, sizes and contact history of one run.
 
-    pv: (7, P) vec3 f64: [X] position [m], [V] velocity (mid-step) [m/s], [W]
-    spin [rad/s], [REF] position at the last neighbour rebuild, [BALL_FORCE],
-    [BALL_TORQUE] the contact loop's ball-side sums, [NET_FORCE] the last
-    undamped resultant incl. gravity [N] (balls only).
-    ps: (3, P) f64: [RADIUS] [m], [MASS] [kg], [INERTIA] [kg m^2], current values
+    px: (2, P) vec3 f64: [X] position [m], [REF] position at the last neighbour rebuild.
+    pv: (5, P) vec3 of the real type (f64, or f32 in mixed precision): [V] velocity (mid-step)
+    [m/s], [W] spin [rad/s], [BALL_FORCE], [BALL_TORQUE] the contact loop's ball-side sums,
+    [NET_FORCE] the last undamped resultant incl. gravity [N] (balls only).
+    ps: (3, P) real: [RADIUS] [m], [MASS] [kg], [INERTIA] [kg m^2], current values
     (radius expansion grows them).
     motion: (2,) f64 max displacement since rebuild, max speed since last check.
     slots: the ball-ball/ball-pebble contact list; reverse: its partner index
@@ -46,7 +46,7 @@ class State:
     ARRAYS = ("position", "velocity", "spin", "reference_position", "net_force", "radius", "mass", "inertia",
               "motion")
     SLOT_ARRAYS = ContactSlots.NAMES
-    VIEWS = {"position": ("pv", X), "velocity": ("pv", V), "spin": ("pv", W), "reference_position": ("pv", REF),
+    VIEWS = {"position": ("px", X), "velocity": ("pv", V), "spin": ("pv", W), "reference_position": ("px", REF),
              "ball_force": ("pv", BALL_FORCE), "ball_torque": ("pv", BALL_TORQUE), "net_force": ("pv", NET_FORCE),
              "radius": ("ps", RADIUS), "mass": ("ps", MASS), "inertia": ("ps", INERTIA)}
 
@@ -54,14 +54,19 @@ class State:
                  facet_point: np.ndarray):
         p, b = model.particle_count, model.ball_count
         self.particle_count = p
-        self.pv = vectors(7, p)
-        self.ps = scalars(ti.f64, 3, p)
+        self.px = vectors64(2, p)
+        self.pv = vectors(5, p)
+        self.ps = scalars(float, 3, p)
         self.motion = scalars(ti.f64, 2)
-        pv = np.zeros((7, max(p, 1), 3))
-        for row, values in ((X, position), (V, velocity), (W, spin), (REF, position)):
+        px = np.zeros((2, max(p, 1), 3))
+        for row, values in ((X, position), (REF, position)):
+            px[row, :p] = np.asarray(values, np.float64).reshape(p, 3)
+        self.px.from_numpy(px)
+        pv = np.zeros((5, max(p, 1), 3), self.pv.to_numpy().dtype)
+        for row, values in ((V, velocity), (W, spin)):
             pv[row, :p] = np.asarray(values, np.float64).reshape(p, 3)
         self.pv.from_numpy(pv)
-        ps = np.zeros((3, max(p, 1)))
+        ps = np.zeros((3, max(p, 1)), self.ps.to_numpy().dtype)
         ps[:, :p] = [model.initial_radius, model.initial_mass, model.initial_inertia]
         self.ps.from_numpy(ps)
         self.order = BallOrder(b)
@@ -90,10 +95,10 @@ class State:
         """The state's part of the step kernel's arguments, by the kernel's parameter names (the contact
         list's arrays are replaced at rebuilds: ask again after one)."""
         slots, planes, rings = self.slots, self.planes, self.rings
-        return {"pv": self.pv, "ps": self.ps, "motion": self.motion, "start": slots.start, "count": slots.count,
-                "sv": slots.sv, "si": slots.si, "rev": self.reverse.rev, "fg": planes.fg, "fv": planes.fv,
-                "fa": planes.fa, "near": planes.near, "rv": rings.rv, "bv": rings.bv, "bi": rings.bi,
-                "block": rings.block, "image": slots.image, "cell": self.cell.cell}
+        return {"px": self.px, "pv": self.pv, "ps": self.ps, "motion": self.motion, "start": slots.start,
+                "count": slots.count, "sv": slots.sv, "si": slots.si, "rev": self.reverse.rev, "fg": planes.fg,
+                "fv": planes.fv, "fa": planes.fa, "near": planes.near, "rv": rings.rv, "bv": rings.bv,
+                "bi": rings.bi, "block": rings.block, "image": slots.image, "cell": self.cell.cell}
 
     def radii(self) -> np.ndarray:
         """(P,) current radii [m] (a host copy, balls by id)."""
@@ -102,7 +107,8 @@ class State:
     def ball_arrays(self) -> list:
         """(array, axis) of every device array indexed by ball (particles, balls first), in the State and
         its boundaries: what moves with the balls (tdem.solver.reorder, which rewrites the contact list itself)."""
-        return [(self.pv, 1), (self.ps, 1)] + [entry for boundary in self.boundaries for entry in boundary.ball_arrays()]
+        own = [(self.px, 1), (self.pv, 1), (self.ps, 1)]
+        return own + [entry for boundary in self.boundaries for entry in boundary.ball_arrays()]
 
     def live_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ball id, partner id, slot) of each listed pair in contact (ContactSlots.live_pairs with the
@@ -142,22 +148,23 @@ class Control:
 
     In a periodic cell, the velocity gradient of its affine field (3,) [1/s] (tdem.solver.periodic).
 
-    Device arrays: facet_velocity_d (F,) vec3, ring_drive_d (R,) vec3, values (7,) f64 (GRAVITY..,
-    RINGS_FREE, GRADIENT..), params (3, 9) f64 (the table with tdem.solver.laws.with_derived columns).
+    Device arrays: facet_velocity_d (F,) vec3 f64, ring_drive_d (R,) vec3 f64, values (7,) f64 (GRAVITY..,
+    RINGS_FREE, GRADIENT..), params (3, 9) of the real type (the table with tdem.solver.laws.with_derived
+    columns).
     """
 
     def __init__(self, facet_velocity: np.ndarray, gravity=(0.0, 0.0, 0.0), rings_free: bool = True,
                  family_params: np.ndarray | None = None, ring_count: int = 0):
         self.facet_velocity = np.asarray(facet_velocity, np.float64).reshape(-1, 3).copy()
-        self.facet_velocity_d = vectors(len(self.facet_velocity))
+        self.facet_velocity_d = vectors64(len(self.facet_velocity))
         # Where each facet's cap grips sit relative to its point + offset (tdem.solver.boundaries.CapGrips):
         # nonzero while the generate stage holds the plane in front of the grips.
         self.grip_shift = np.zeros_like(self.facet_velocity)
-        self.grip_shift_d = vectors(len(self.facet_velocity))
+        self.grip_shift_d = vectors64(len(self.facet_velocity))
         self.ring_drive = np.zeros((int(ring_count), 3))
-        self.ring_drive_d = vectors(ring_count)
+        self.ring_drive_d = vectors64(ring_count)
         self.values = scalars(ti.f64, GRADIENT + 3)
-        self.params = scalars(ti.f64, 3, laws.DEVICE_PARAM_COUNT)
+        self.params = scalars(float, 3, laws.DEVICE_PARAM_COUNT)
         self._values = np.zeros(GRADIENT + 3)
         self.gravity = gravity
         self.rings_free = rings_free
@@ -222,4 +229,4 @@ class Control:
     @family_params.setter
     def family_params(self, value: np.ndarray) -> None:
         self._family_params = np.array(value, np.float64).reshape(3, laws.FAMILY_PARAM_COUNT)
-        self.params.from_numpy(laws.with_derived(self._family_params))
+        self.params.from_numpy(laws.with_derived(self._family_params).astype(self.params.to_numpy().dtype))

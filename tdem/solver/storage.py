@@ -6,7 +6,7 @@ a vector-valued scalar argument more), so the solver packs related
 quantities into one ndarray, passes control values through a small f64
 array, and launches its step kernel through compute graphs
 (tdem.solver.simulation.StepGraphs), whose launches are made in C++. Particle
-arrays are quantity-major (``pv[X, i]`` is particle i's position: the
+arrays are quantity-major (``px[X, i]`` is particle i's position: the
 positions of neighbouring particles, which the contact loop reads, sit
 together); slot and contact arrays are slot-major (``sv[slot, FORCE]`` in the
 CSR contact list, ``fv[i, f, ...]`` for ball-facet contacts: what the gather
@@ -27,30 +27,55 @@ from __future__ import annotations
 import numpy as np
 import taichi as ti
 
+# The run's real type is Taichi's default_fp (tdem.solver.runtime.init: f64, or f32 in mixed
+# precision): ``vec3``, ``float`` annotations and float literals in kernels are of that type. Positions
+# and the geometry they are measured against are always f64 (``pos3``): at 70 mm a ball moving
+# 0.01 m/s moves 1e-8 m in a 1e-6 s step, about three f32 ulps of its position.
 vec3 = ti.math.vec3
+pos3 = ti.types.vector(3, ti.f64)
 
-# Leading index of State.pv (vec3, one row per particle quantity) and State.ps (f64).
-X, V, W, REF, BALL_FORCE, BALL_TORQUE, NET_FORCE = range(7)
+# Leading index of State.px (pos3), State.pv (vec3, one row per particle quantity) and State.ps (real).
+X, REF = range(2)
+V, W, BALL_FORCE, BALL_TORQUE, NET_FORCE = range(5)
 RADIUS, MASS, INERTIA = range(3)
 # Control.values (f64): gravity x, y, z [m/s^2], rings free (1.0) or held (0.0).
 GRAVITY, RINGS_FREE = 0, 3
-V1 = ti.types.ndarray(dtype=vec3, ndim=1)
+V1 = ti.types.ndarray(dtype=vec3, ndim=1)  # real vectors
 V2 = ti.types.ndarray(dtype=vec3, ndim=2)
 V3 = ti.types.ndarray(dtype=vec3, ndim=3)
-F1 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+P1 = ti.types.ndarray(dtype=pos3, ndim=1)  # f64 vectors: positions, geometry
+P2 = ti.types.ndarray(dtype=pos3, ndim=2)
+R1 = ti.types.ndarray(dtype=float, ndim=1)  # real scalars
+R2 = ti.types.ndarray(dtype=float, ndim=2)
+F1 = ti.types.ndarray(dtype=ti.f64, ndim=1)  # f64 scalars
 F2 = ti.types.ndarray(dtype=ti.f64, ndim=2)
 I1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
 I2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
 
+
+def real():
+    """The run's real type (ti.f64, or ti.f32 in mixed precision): Taichi's default_fp."""
+    return ti.lang.impl.get_runtime().default_fp
+
+
 def vectors(*shape: int) -> ti.Ndarray:
-    """A zeroed vec3 f64 ndarray (every extent at least 1)."""
+    """A zeroed vec3 ndarray of the real type (every extent at least 1)."""
+    arr = ti.Vector.ndarray(3, real(), shape=tuple(max(int(n), 1) for n in shape))
+    arr.fill(0.0)
+    return arr
+
+
+def vectors64(*shape: int) -> ti.Ndarray:
+    """A zeroed vec3 f64 ndarray (positions and geometry; every extent at least 1)."""
     arr = ti.Vector.ndarray(3, ti.f64, shape=tuple(max(int(n), 1) for n in shape))
     arr.fill(0.0)
     return arr
 
 
 def scalars(dtype, *shape: int) -> ti.Ndarray:
-    """A zeroed scalar ndarray (every extent at least 1)."""
+    """A zeroed scalar ndarray (every extent at least 1); ``float`` is the real type."""
+    if dtype is float:
+        dtype = real()
     arr = ti.ndarray(dtype, shape=tuple(max(int(n), 1) for n in shape))
     arr.fill(0)
     return arr
@@ -122,7 +147,10 @@ class View:
         return np.empty(self.array.shape, np.int8)[self._index()].shape
 
     def to_numpy(self) -> np.ndarray:
+        """A host copy; f32 values (mixed precision) as f64, exactly (from_numpy narrows them back)."""
         values = np.ascontiguousarray(self.array.to_numpy()[self._index()])
+        if values.dtype == np.float32:
+            values = values.astype(np.float64)
         order = self._ordered()
         return values if order is None else order.to_ids(values)
 
