@@ -7,7 +7,7 @@ number of full steps (neighbours, contacts with history and rolling
 resistance, facets, integration). Prints where the time goes; the last line is
 ``particle-steps/s: <number> ...``.
 
-    python tools/bench.py [--n 14000] [--steps 2000] [--arch cpu]
+    python tools/bench.py [--n 14000] [--steps 2000] [--arch cpu] [--precision f64]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from tdem.apparatus.bed import build_bed
-from tdem.config import ARCHES, WAIT_POLICIES, SimulationConfig
+from tdem.config import ARCHES, PRECISIONS, WAIT_POLICIES, SimulationConfig
 
 
 def main() -> None:
@@ -29,6 +29,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2000, help="timed steps")
     parser.add_argument("--settle", type=int, default=3000, help="settling steps before timing")
     parser.add_argument("--arch", default="cpu", choices=ARCHES)
+    parser.add_argument("--precision", default=SimulationConfig().precision, choices=PRECISIONS,
+                        help="the solver's real type (simulation.precision)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--wait-policy", default=SimulationConfig().wait_policy, choices=WAIT_POLICIES,
@@ -44,7 +46,7 @@ def main() -> None:
 
     from tdem.solver import awake, runtime
 
-    arch = runtime.init(args.arch, threads=args.threads, profile=args.profile)
+    arch = runtime.init(args.arch, precision=args.precision, threads=args.threads, profile=args.profile)
     with awake.kept_awake(args.wait_policy, arch, args.threads):
         timed_run(args)
 
@@ -98,7 +100,7 @@ def timed_run(args) -> None:
 
     step_ms = wall / args.steps * 1e3
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}, "
-          f"wait policy {args.wait_policy}")
+          f"precision {args.precision}, wait policy {args.wait_policy}")
     rows = sim.state.slots.rows()
     print(f"balls: {n}, box {box * 1e3:.1f} mm, slot capacity/ball {sim.state.slots.capacity / n:.2f} (rows hold "
           f"{rows.mean():.2f} on average, {rows.max()} at most), contacts per particle {contacts_pp:.2f}")

@@ -16,6 +16,7 @@ of steps, move more), so the step with the rebuilds' time left out and one
 rebuild are also given apart (each bed's rebuilds are timed as they happen). The last line: ``spread: <x> ...``.
 
     python tools/scaling.py [--sizes 2000,14000,50000,200000] [--rounds 10] [--work 4e6] [--settle 1500]
+                            [--precision f64]
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import time
 import numpy as np
 
 from tdem.apparatus.bed import build_bed
-from tdem.config import ARCHES, WAIT_POLICIES, SimulationConfig
+from tdem.config import ARCHES, PRECISIONS, WAIT_POLICIES, SimulationConfig
 
 
 def main() -> None:
@@ -39,6 +40,8 @@ def main() -> None:
     parser.add_argument("--work", type=float, default=4e6, help="particle-steps per chunk (steps = work / balls)")
     parser.add_argument("--settle", type=int, default=1500, help="settling steps of each bed before timing")
     parser.add_argument("--arch", default="cpu", choices=ARCHES)
+    parser.add_argument("--precision", default=SimulationConfig().precision, choices=PRECISIONS,
+                        help="the solver's real type (simulation.precision)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--wait-policy", default=SimulationConfig().wait_policy, choices=WAIT_POLICIES,
@@ -50,7 +53,7 @@ def main() -> None:
 
     from tdem.solver import awake, runtime
 
-    arch = runtime.init(args.arch, threads=args.threads)
+    arch = runtime.init(args.arch, precision=args.precision, threads=args.threads)
     with awake.kept_awake(args.wait_policy, arch, args.threads):
         timed_run(args, sizes)
 
@@ -82,6 +85,7 @@ def timed_run(args, sizes: list[int]) -> None:
             rebuilds[n] += sim.search.rebuild_count - before
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, arch={args.arch}, "
+          f"precision {args.precision}, "
           f"wait policy {args.wait_policy}; "
           f"{args.rounds} rounds of chunks of about {args.work:.2g} particle-steps, sizes in turn")
     print("| balls | steps a chunk | per step, median (best) | particle-steps/s, median | ns per particle-step "
