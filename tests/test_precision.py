@@ -14,6 +14,8 @@ own. Tolerances:
   1e-9 m, an eighth of an f32 ulp of its position: plain f32 positions would not move at all) ends
   within 1e-9 m of the f64 run and of x0 + v t; the f32 velocity's rounding is 6e-8 of the
   0.1 mm travelled, 6e-12 m.
+- Repeatability: a mixed run is bitwise repeatable, as an f64 one is (the gather's fixed order
+  does not depend on the type).
 - The quick case: another rounding is another trajectory of the same specimen (as another CPU
   model gives, docs/explanation/performance.md), so the curves agree as statistics, not bits:
   the mean difference of the stress ratio over the shear's records is within 2 % of its peak, and
@@ -82,6 +84,37 @@ def test_drifting_ball_keeps_its_motion_in_mixed_precision(tmp_path):
     assert np.abs(f64["position"] - exact).max() < 1e-12
     assert np.abs(mixed["position"] - f64["position"]).max() < 1e-9
     assert np.abs(mixed["position"] - exact).max() < 1e-9
+
+
+REPEAT = """
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[2])
+import scenes
+from test_determinism import box_scene_toml
+from tdem.solver import runtime
+runtime.init("cpu", precision="mixed")
+_, sim = scenes.build(box_scene_toml())
+sim.step(2000)
+np.savez(sys.argv[1], **sim.state.to_arrays())
+"""
+
+
+def test_a_mixed_run_is_bitwise_repeatable(tmp_path):
+    """test_determinism's pile (300 balls, friction, rolling, dashpots, ~100 rebuilds) twice in mixed
+    precision, each in its own process: every state array the same, bit for bit."""
+    worker = tmp_path / "repeat.py"
+    worker.write_text(REPEAT)
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}.npz"
+        done = subprocess.run([sys.executable, str(worker), str(out), str(HERE)], capture_output=True, text=True,
+                              timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+        runs.append(dict(np.load(out)))
+    assert runs[0].keys() == runs[1].keys()
+    for name in runs[0]:
+        assert np.array_equal(runs[0][name], runs[1][name]), f"{name} differs"
 
 
 def quick_run(tmp_path, precision: str) -> dict:
