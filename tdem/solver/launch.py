@@ -22,6 +22,8 @@ import inspect
 import numpy as np
 import taichi as ti
 
+from tdem.solver.storage import real
+
 
 class Launcher:
     """``kernel`` dispatched ``repeats`` times in one compute graph; call it with the kernel's arguments."""
@@ -33,7 +35,7 @@ class Launcher:
         for name, parameter in parameters.items():
             kind = parameter.annotation
             if isinstance(kind, ti.types.ndarray_type.NdarrayType):
-                dtype = ti.lang.impl.get_runtime().default_fp if kind.dtype is float else kind.dtype  # the real type
+                dtype = real() if kind.dtype is float else kind.dtype
                 symbols.append(ti.graph.Arg(ti.graph.ArgKind.NDARRAY, name, dtype=dtype, ndim=kind.ndim))
             elif kind in (ti.i32, ti.f64, ti.f32, ti.i64):
                 symbols.append(ti.graph.Arg(ti.graph.ArgKind.SCALAR, name, dtype=kind))
