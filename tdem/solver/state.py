@@ -62,11 +62,11 @@ class State:
         for row, values in ((X, position), (REF, position)):
             px[row, :p] = np.asarray(values, np.float64).reshape(p, 3)
         self.px.from_numpy(px)
-        pv = np.zeros((5, max(p, 1), 3), self.pv.to_numpy().dtype)
+        pv = np.zeros((5, max(p, 1), 3), storage.real_numpy())
         for row, values in ((V, velocity), (W, spin)):
             pv[row, :p] = np.asarray(values, np.float64).reshape(p, 3)
         self.pv.from_numpy(pv)
-        ps = np.zeros((3, max(p, 1)), self.ps.to_numpy().dtype)
+        ps = np.zeros((3, max(p, 1)), storage.real_numpy())
         ps[:, :p] = [model.initial_radius, model.initial_mass, model.initial_inertia]
         self.ps.from_numpy(ps)
         self.order = BallOrder(b)
@@ -229,4 +229,4 @@ class Control:
     @family_params.setter
     def family_params(self, value: np.ndarray) -> None:
         self._family_params = np.array(value, np.float64).reshape(3, laws.FAMILY_PARAM_COUNT)
-        self.params.from_numpy(laws.with_derived(self._family_params).astype(self.params.to_numpy().dtype))
+        self.params.from_numpy(laws.with_derived(self._family_params).astype(storage.real_numpy()))

@@ -58,6 +58,11 @@ def real():
     return ti.lang.impl.get_runtime().default_fp
 
 
+def real_numpy() -> type:
+    """The numpy type of the real type (what host arrays bound for real-typed ndarrays hold)."""
+    return np.float32 if real() == ti.f32 else np.float64
+
+
 def vectors(*shape: int) -> ti.Ndarray:
     """A zeroed vec3 ndarray of the real type (every extent at least 1)."""
     arr = ti.Vector.ndarray(3, real(), shape=tuple(max(int(n), 1) for n in shape))
