@@ -15,12 +15,35 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import time
 
 import numpy as np
 
 from tdem.apparatus.bed import build_bed
 from tdem.config import ARCHES, PRECISIONS, WAIT_POLICIES, SimulationConfig
+
+# What the other tools read of a bench run's printed output (tools/precision.py, liggghts_speed.py,
+# gpu_check.py run it in a process of its own: Taichi holds one arch and real type per process).
+FIGURES = {
+    "rate": r"^particle-steps/s: *([0-9.eE+-]+)",
+    "detail": r"^particle-steps/s: *\S+ *(.*)$",
+    "best": r"^best chunk: *([0-9.eE+-]+)",
+    "step_ms": r"^per step ([0-9.]+) ms",
+    "solver_mb": r"^solver arrays: ([0-9.]+) MB",
+    "gb_per_million": r"^solver arrays: .*\(([0-9.]+) GB per million",
+    "machine": r"^machine: (.*)$",
+}
+
+
+def figures(output: str) -> dict[str, str]:
+    """The FIGURES a bench run printed in ``output``, by name (the last of each); one not printed is left out."""
+    found = {}
+    for name, pattern in FIGURES.items():
+        matches = re.findall(pattern, output, flags=re.M)
+        if matches:
+            found[name] = matches[-1].strip()
+    return found
 
 
 def main() -> None:

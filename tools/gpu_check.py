@@ -17,13 +17,13 @@ the table is printed all the same. Nothing is written outside ``--out``.
 from __future__ import annotations
 
 import argparse
-import re
 import subprocess
 import sys
 import time
 import tomllib
 from pathlib import Path
 
+from bench import figures  # tools/bench.py, beside this script
 from tdem.config import ARCHES, PRECISIONS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -55,14 +55,11 @@ def run(command: list[str], seconds: float) -> tuple[str, str]:
 
 
 def bench_row(output: str, why: str, n: int, precision: str) -> str:
-    rate = re.search(r"particle-steps/s: *([0-9.eE+]+)", output)
-    best = re.search(r"best chunk: *([0-9.eE+]+)", output)
-    step = re.search(r"per step ([0-9.]+) ms", output)
-    memory = re.search(r"solver arrays: ([0-9.]+ MB)", output)
-    if why or not rate:
+    found = figures(output)
+    if why or not {"rate", "best", "step_ms", "solver_mb"} <= found.keys():
         return f"| bench, {n:,} balls, {precision} | {why or 'no rate printed'} | | |"
-    return (f"| bench, {n:,} balls, {precision} | {float(rate.group(1)):.3e} particle-steps/s (best chunk "
-            f"{float(best.group(1)):.3e}) | {step.group(1)} ms a step | {memory.group(1)} |")
+    return (f"| bench, {n:,} balls, {precision} | {float(found['rate']):.3e} particle-steps/s (best chunk "
+            f"{float(found['best']):.3e}) | {found['step_ms']} ms a step | {found['solver_mb']} MB |")
 
 
 def paper_rows(out: Path, why: str, strain: float, precision: str) -> list[str]:

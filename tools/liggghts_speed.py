@@ -27,6 +27,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from bench import figures  # tools/bench.py, beside this script
+
 HERE = Path(__file__).resolve().parent
 DECKS = HERE / "liggghts" / "speed"
 BALLS = 14000  # make_packing.py's count
@@ -69,10 +71,10 @@ def liggghts_rate(cache: Path, binary: str, ranks: int, steps: int) -> float:
 
 def tdem_rate(bench_args: list[str]) -> tuple[float, str]:
     done = subprocess.run([sys.executable, str(HERE / "bench.py"), *bench_args], capture_output=True, text=True)
-    found = re.findall(r"^particle-steps/s: *([0-9.eE+-]+)(.*)$", done.stdout, flags=re.M)
-    if done.returncode != 0 or not found:
+    found = figures(done.stdout)
+    if done.returncode != 0 or "rate" not in found:
         sys.exit(f"tools/bench.py failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
-    return float(found[-1][0]), found[-1][1].strip()
+    return float(found["rate"]), found["detail"]
 
 
 def main() -> None:

@@ -13,7 +13,6 @@ each precision, and the ratio of each adjacent pair. The last line:
 from __future__ import annotations
 
 import argparse
-import re
 import shlex
 import subprocess
 import sys
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import figures  # tools/bench.py, beside this script
 from tdem.config import ARCHES, PRECISIONS
 
 BENCH = Path(__file__).resolve().parent / "bench.py"
@@ -31,12 +31,10 @@ def bench(precision: str, args) -> tuple[float, float, str]:
     command = [sys.executable, str(BENCH), "--n", str(args.n), "--arch", args.arch, "--precision", precision,
                *shlex.split(args.bench_args)]
     done = subprocess.run(command, capture_output=True, text=True)
-    if done.returncode != 0:
-        sys.exit(f"precision: {shlex.join(command)} failed:\n{done.stderr[-2000:]}")
-    rate = re.search(r"^particle-steps/s: (\S+)", done.stdout, re.M)
-    memory = re.search(r"^solver arrays: .*\((\S+) GB per million", done.stdout, re.M)
-    machine = re.search(r"^machine: (.*)$", done.stdout, re.M)
-    return float(rate.group(1)), float(memory.group(1)), machine.group(1)
+    found = figures(done.stdout)
+    if done.returncode != 0 or not {"rate", "gb_per_million", "machine"} <= found.keys():
+        sys.exit(f"precision: {shlex.join(command)} failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+    return float(found["rate"]), float(found["gb_per_million"]), found["machine"]
 
 
 def main() -> None:
