@@ -63,8 +63,3 @@ def init(arch: str = "cpu", *, precision: str = "f64", threads: int | None = Non
 def active_arch() -> str | None:
     """The arch passed to `init`, or None before it."""
     return _active_arch
-
-
-def active_precision() -> str | None:
-    """The precision passed to `init`, or None before it."""
-    return _active_precision
