@@ -254,14 +254,15 @@ def cap_state_kernel(law_key: str):
 
     @ti.kernel
     def cap_state(fv: V3, fa: I2, fg: P2, ps: R2, params: R2, ball_count: ti.i32, cap: ti.i32, other_cap: ti.i32,
-                  block_load: P2, out: F1):
+                  block_load: P2, grip_load: P2, grips: ti.i32, out: F1):
         """What the servo needs in one launch and one read-back.
 
         out[0] <- z force of the balls on plane `cap` [N]; out[1] <- the summed
         normal stiffness of its active contacts, each the kn of the ball-facet
         law (`params`: the active family table) [N/m]; out[2] <- the z distance
         from `other_cap` to `cap` [m]. Block partial sums, then in block order
-        (deterministic).
+        (deterministic). With ``grips`` = 1 the cap's grips' force and stiffness
+        (CapGrips.load, summed by grip_loads just before) are added last.
         """
         blocks = (ball_count + BLOCK - 1) // BLOCK
         for block in range(blocks):
@@ -280,6 +281,9 @@ def cap_state_kernel(law_key: str):
             for block in range(blocks):
                 total_load += block_load[block, 0][0]
                 total_stiffness += block_load[block, 0][1]
+            if grips == 1:  # the force on the grips is the force on the cap
+                total_load += grip_load[cap, 0][2]
+                total_stiffness += grip_load[cap, 1][0]
             out[0] = total_load
             out[1] = total_stiffness
             out[2] = fg[cap, POINT][2] - fg[other_cap, POINT][2]

@@ -286,13 +286,17 @@ class Simulation:
             load = load + self._grip_loads()[:f, 0]
         return load
 
-    def _grip_loads(self) -> np.ndarray:
-        """(F, 2, 3) CapGrips.load, summed now from the last step's slot loads (see boundaries.grip_loads)."""
+    def _sum_grip_loads(self) -> None:
+        """CapGrips.load, summed now from the last step's slot loads (see boundaries.grip_loads)."""
         s, m = self.state, self.model
         launcher(boundaries.grip_loads_kernel(m.law_key))(s.ps, self.control.params, s.slots.sv, s.slots.si,
                                                           s.reverse.rev, m.grip_cap, s.grips.load, m.grip_start,
                                                           m.grip_count, m.facet_count)
-        return s.grips.load.to_numpy()
+
+    def _grip_loads(self) -> np.ndarray:
+        """(F, 2, 3) CapGrips.load, summed now."""
+        self._sum_grip_loads()
+        return self.state.grips.load.to_numpy()
 
     def cell_sums(self) -> tuple[np.ndarray, float]:
         """A periodic cell's contacts now: ((3, 3) sum of f (x) d [N m], the servo's stiffness sum [N m^2])
@@ -306,17 +310,16 @@ class Simulation:
     def cap_state(self, cap: int, other_cap: int) -> tuple[float, float, float]:
         """(z load of the balls on facet ``cap`` [N], summed normal stiffness of its contacts, each the
         ball-facet law's kn under the active family table [N/m], z distance from ``other_cap`` [m]) in one
-        launch and one read-back (two with cap grips)."""
-        planes = self.state.planes
+        launch (two with cap grips) and three element reads: the servo's every few steps, where a
+        to_numpy would cost 0.5 ms."""
+        planes, grips = self.state.planes, self.model.grip_count > 0
+        if grips:  # the cap's glued balls or ridges carry part of its load
+            self._sum_grip_loads()
         launcher(boundaries.cap_state_kernel(self.model.law_key))(
             planes.fv, planes.fa, planes.fg, self.state.ps, self.control.params, self.model.ball_count, cap,
-            other_cap, planes.block_load, self._servo_out)
+            other_cap, planes.block_load, self.state.grips.load, int(grips), self._servo_out)
         load, stiffness, height = (read(self._servo_out, k) for k in range(3))
-        if self.model.grip_count:  # the cap's glued balls or ridges carry part of its load
-            grip_force, (grip_stiffness, _, _) = self._grip_loads()[cap]
-            load += grip_force[2]  # the force on the grips is the force on the cap
-            stiffness += grip_stiffness
-        return float(load), float(stiffness), float(height)
+        return load, stiffness, height
 
     def device_bytes(self) -> int:
         """Bytes of the solver's device arrays (state, contact list, reverse list, cell grid, boundaries)."""
