@@ -1,12 +1,12 @@
 """Where the contact loop's time goes: the step timed with parts of the contact law taken out.
 
 Each variant runs in a process of its own, on the bench's bed (tools/bench.py: radii 0.9-1.6 mm,
-Table 1 ball-ball law, six walls, settled under the full law): the settled bed is stepped once
-with the full law, then the law is swapped for the variant (its kernels compiled anew) and the
-step timed. The figure is the fastest launch of the step's contact loop (Taichi's kernel
-profiler: its task with the most time), the least disturbed by this VM's drift; the variants are
-taken in turn ``--rounds`` times and each reported as the median of its rounds, and as a share
-of the full law's time. A variant is not physics: it only says what a part costs.
+Table 1 ball-ball law, six walls, settled under the full law), then the law is swapped for the
+variant (its kernels compiled anew) and the step timed. The figure is the fastest launch of the
+step's contact loop (Taichi's kernel profiler: its task with the most time), the least disturbed
+by this VM's drift; the variants are taken in turn ``--rounds`` times and each reported as the
+median of its rounds, and as a share of the full law's time. A variant is not physics: it only
+says what a part costs.
 
 - ``full``: the law as it is (tdem.solver.laws.rrlinear).
 - ``fixed-constants``: the deformability constants (kn, ks, damping, rolling stiffness: two
