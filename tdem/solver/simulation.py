@@ -283,7 +283,8 @@ class Simulation:
         boundaries.plane_loads(planes.fv, self.model.ball_count, f, planes.block_load, planes.load)
         load = planes.load.to_numpy()[:f]
         if self.model.grip_count:
-            load = load + self._grip_loads()[:f, 0]
+            self._sum_grip_loads()
+            load = load + self.state.grips.load.to_numpy()[:f, 0]
         return load
 
     def _sum_grip_loads(self) -> None:
@@ -292,11 +293,6 @@ class Simulation:
         launcher(boundaries.grip_loads_kernel(m.law_key))(s.ps, self.control.params, s.slots.sv, s.slots.si,
                                                           s.reverse.rev, m.grip_cap, s.grips.load, m.grip_start,
                                                           m.grip_count, m.facet_count)
-
-    def _grip_loads(self) -> np.ndarray:
-        """(F, 2, 3) CapGrips.load, summed now."""
-        self._sum_grip_loads()
-        return self.state.grips.load.to_numpy()
 
     def cell_sums(self) -> tuple[np.ndarray, float]:
         """A periodic cell's contacts now: ((3, 3) sum of f (x) d [N m], the servo's stiffness sum [N m^2])
