@@ -56,6 +56,41 @@ def test_half_list_matches_brute_force_and_after_moves():
     check_half_list(sim, moved, radius)
 
 
+def test_load_entries_number_each_partners_slots_consecutively():
+    """The gather reads each particle's loads from consecutive entries: the listed slots ordered by
+    partner, then by slot (the oracle: a lexsort of the listed slots). ENTRY and SOURCE are inverse
+    maps over them, the reverse list holds each particle's entries, the host's entries() agrees
+    with the device, and loads written by slot read back by slot."""
+    position, radius = polydisperse()
+    _, sim = scenes.build(cloud_toml(position, radius))
+    sim.step(5)
+    slots, reverse = sim.state.slots, sim.state.reverse
+    si, rev = slots.si.to_numpy(), reverse.rev.to_numpy()
+    start, count = slots.start.to_numpy(), slots.rows()
+    listed = np.concatenate([np.arange(start[i], start[i] + count[i]) for i in range(len(count))])
+    partner = si[listed, neighbors.PARTNER]
+    by_entry = listed[np.lexsort((listed, partner))]  # entry e holds the loads of slot by_entry[e]
+    assert len(listed) > 150 and np.bincount(partner).max() >= 3  # particles with several slots each
+    entries = np.arange(len(listed))
+    assert np.array_equal(si[entries, neighbors.SOURCE], by_entry)
+    assert np.array_equal(si[by_entry, neighbors.ENTRY], entries)
+    first = 0
+    for q in range(sim.model.particle_count):
+        n = rev[q, 0]
+        assert np.array_equal(rev[q, 1:1 + n], np.arange(first, first + n))
+        assert np.all(si[si[rev[q, 1:1 + n], neighbors.SOURCE], neighbors.PARTNER] == q)
+        first += n
+    host_slot, host_entry = slots.entries()
+    assert np.array_equal(host_slot, listed) and np.array_equal(host_entry, si[listed, neighbors.ENTRY])
+
+    loads = np.random.default_rng(4).normal(size=(slots.capacity, 3))
+    loads[np.setdiff1d(np.arange(slots.capacity), listed)] = 0.0  # unlisted slots carry no load
+    slots.force.from_numpy(loads)
+    assert np.array_equal(slots.force.to_numpy(), loads)
+    stored = slots.sl.to_numpy()[:, neighbors.FORCE]
+    assert np.array_equal(stored[si[listed, neighbors.ENTRY]], loads[listed])
+
+
 def test_list_stays_valid_while_stepping():
     """Stepping rebuilds on its own: after every step the list is the oracle at the positions of the
     last rebuild (reference_position), every touching pair is listed, and no particle has moved more

@@ -42,6 +42,7 @@ from tdem.solver.storage import V as VEL
 from tdem.solver.neighbors import ACTIVE as SLOT_ACTIVE
 from tdem.solver.neighbors import FORCE as SLOT_FORCE
 from tdem.solver.neighbors import OWNER as SLOT_OWNER
+from tdem.solver.neighbors import SOURCE as SLOT_SOURCE
 
 vec3 = ti.math.vec3
 BLOCK = 64  # balls per block of a deterministic partial sum
@@ -342,7 +343,7 @@ class PebbleRings(Rings):
 
     @staticmethod
     @ti.func
-    def advance(px: P2, pv: V2, rv: P2, sv: V2, rev: I2, pebble_offset: P1, ring_mass: R1, motion: F1,
+    def advance(px: P2, pv: V2, rv: P2, sl: V2, rev: I2, pebble_offset: P1, ring_mass: R1, motion: F1,
                 ball_count: ti.i32, ring_count: ti.i32, per_ring: ti.i32, control: F1, drive: P1, alpha: ti.f64,
                 dt: ti.f64, serial: ti.template()):
         ti.loop_config(serialize=serial)
@@ -351,7 +352,7 @@ class PebbleRings(Rings):
             for p in range(r * per_ring, (r + 1) * per_ring):
                 q = ball_count + p
                 for k in range(rev[q, 0]):
-                    force += sv[rev[q, 1 + k], SLOT_FORCE]
+                    force += sl[rev[q, 1 + k], SLOT_FORCE]
             move_ring(rv, r, force, ring_mass[r], control[RINGS_FREE], drive[r], alpha, dt)
         max_displacement_sq = ti.f64(0.0)
         ti.loop_config(serialize=serial)
@@ -500,7 +501,7 @@ def grip_loads_kernel(law_key: str):
     law = laws.family_laws(law_key)[BALL_FACET]
 
     @ti.kernel
-    def grip_loads(ps: R2, params: R2, sv: V2, si: I2, rev: I2, grip_cap: I1, load: P2, grip_start: ti.i32,
+    def grip_loads(ps: R2, params: R2, sl: V2, si: I2, rev: I2, grip_cap: I1, load: P2, grip_start: ti.i32,
                    grip_count: ti.i32, facet_count: ti.i32):
         """CapGrips.load from the last step's slot loads (launched by the servo's and the records' reads,
         not by every step): the force of the balls on each facet's grips, and the summed normal stiffness
@@ -513,9 +514,10 @@ def grip_loads_kernel(law_key: str):
                 if grip_cap[g] == f:
                     q = grip_start + g
                     for k in range(rev[q, 0]):
-                        slot = rev[q, 1 + k]
+                        entry = rev[q, 1 + k]
+                        slot = si[entry, SLOT_SOURCE]
                         i = si[slot, SLOT_OWNER]
-                        force += sv[slot, SLOT_FORCE]
+                        force += sl[entry, SLOT_FORCE]
                         if si[slot, SLOT_ACTIVE] == 1:
                             stiffness += ti.static(law.constants)(params, BALL_FACET, ps[RADIUS, i], ps[RADIUS, q],
                                                                   ps[MASS, i], ps[MASS, q]).kn

@@ -1,9 +1,10 @@
 """Listed contacts: ball i against its half-list partners (balls, ring pebbles and cap grips).
 
 For each ball i the step kernel evaluates the law for its listed partners
-q > i, stores the force and moment on each partner in the slot (gathered
-later by tdem.solver.integrate), and sums the reactions on i locally. Inactive
-slots hold zero load; they are written only when a contact breaks. Per-contact
+q > i, stores the force and moment on each partner at the slot's load entry
+(tdem.solver.neighbors.ContactSlots; gathered later by tdem.solver.integrate),
+and sums the reactions on i locally. Inactive slots hold zero load; they are
+written only when a contact breaks. Per-contact
 constants come from the family's law (tdem.solver.laws.LAWS; a few flops, cheaper
 here than storing them).
 
@@ -18,15 +19,15 @@ from tdem.solver import laws, periodic
 from tdem.solver.storage import F1, I1, I2, MASS, P2, R2, RADIUS, V2, W, X, pos3
 from tdem.solver.storage import V as VEL
 from tdem.solver.laws import BALL_BALL, BALL_FACET, BALL_PEBBLE
-from tdem.solver.neighbors import ACTIVE, FORCE, PARTNER, ROLL, SHEAR, TORQUE
+from tdem.solver.neighbors import ACTIVE, ENTRY, FORCE, PARTNER, ROLL, SHEAR, TORQUE
 
 vec3 = ti.math.vec3
 
 
 @ti.func
 def listed_contacts(law_key: ti.template(), cell_kind: ti.template(), params: R2, px: P2, pv: V2, ps: R2,
-                    start: I1, count: I1, sv: V2, si: I2, image: I1, cell: F1, control: F1, ball_count: ti.i32,
-                    grip_start: ti.i32, dt: float, i: ti.i32, xi: pos3, vi: vec3, wi: vec3, ri: float, mi: float,
+                    start: I1, count: I1, sv: V2, sl: V2, si: I2, image: I1, cell: F1, control: F1,
+                    ball_count: ti.i32, grip_start: ti.i32, dt: float, i: ti.i32, xi: pos3, vi: vec3, wi: vec3, ri: float, mi: float,
                     force: ti.template(), torque: ti.template()):
     """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i. In a periodic
     cell (``cell_kind``) the partner is its listed image, moving with the affine field relative to i."""
@@ -73,7 +74,8 @@ def listed_contacts(law_key: ti.template(), cell_kind: ti.template(), params: R2
             sv[k, SHEAR] = r.shear_spring
             sv[k, ROLL] = r.roll_moment
             si[k, ACTIVE] = 1 if overlap > 0.0 else 0
-            sv[k, FORCE] = r.force
-            sv[k, TORQUE] = arm_j.cross(r.force) + r.moment
+            entry = si[k, ENTRY]  # the partner's loads are gathered from consecutive entries
+            sl[entry, FORCE] = r.force
+            sl[entry, TORQUE] = arm_j.cross(r.force) + r.moment
             force -= r.force
             torque -= arm_i.cross(r.force) + r.moment

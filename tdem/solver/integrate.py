@@ -24,9 +24,10 @@ vec3 = ti.math.vec3
 
 
 @ti.func
-def gather_and_integrate(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sv: V2, rev: I2, motion: F1,
+def gather_and_integrate(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sl: V2, rev: I2, motion: F1,
                          control: F1, ball_count: ti.i32, alpha: float, dt: ti.f64):
-    """Sum each ball's loads in a fixed order (own sums, then its reverse slots ascending), then integrate it.
+    """Sum each ball's loads in a fixed order (own sums, then its load entries: its slots ascending), then
+    integrate it.
 
     In a periodic cell (``cell_kind``) v is the velocity relative to the cell's affine field, which
     carries the ball along too (tdem.solver.periodic): damping acts on v alone. Loads and velocities
@@ -45,9 +46,9 @@ def gather_and_integrate(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sv: V
         force = pv[BALL_FORCE, j]
         torque = pv[BALL_TORQUE, j]
         for k in range(rev[j, 0]):
-            flat = rev[j, 1 + k]
-            force += sv[flat, FORCE]
-            torque += sv[flat, TORQUE]
+            entry = rev[j, 1 + k]
+            force += sl[entry, FORCE]
+            torque += sl[entry, TORQUE]
         mass = ps[MASS, j]
         force += mass * gravity
         pv[NET_FORCE, j] = force

@@ -50,21 +50,31 @@ COUNT_MARGIN = 1.0e-9
 # that the writing pass need not search the cells again; a ball with more searches again.
 FOUND_PER_BALL = 8
 
-# Last index of ContactSlots.sv (vec3) and ContactSlots.si (i32).
-SHEAR, ROLL, FORCE, TORQUE = range(4)
-PARTNER, ACTIVE, OWNER = range(3)
+# Last index of ContactSlots.sv (vec3, by slot), ContactSlots.sl (vec3, by load entry) and ContactSlots.si (i32).
+SHEAR, ROLL = range(2)
+FORCE, TORQUE = range(2)
+PARTNER, ACTIVE, OWNER, ENTRY, SOURCE = range(5)
 
 
 class ContactSlots:
     """One neighbour list in CSR form, packed.
 
     start: (B + 1,) i32, ball i's row begins at slot start[i]; count: (B,) i32 partners listed in
-    it (slots start[i] + count[i] .. start[i + 1] - 1 are unused and cleared); sv: (C, 4) vec3
-    of the real type: [SHEAR] linear shear force [N], [ROLL] rolling moment [N m], [FORCE] contact force on
-    the partner [N], [TORQUE] moment on the partner about its centre [N m]; si: (C, 3) i32:
-    [PARTNER] particle index, [ACTIVE] 1 while in contact, [OWNER] the row's ball. C is the
-    capacity. The attributes named after each quantity are host views (shear, roll, force,
-    torque, partner, active, owner). In a periodic cell, image (C,) i32 is each pair's image code
+    it (slots start[i] + count[i] .. start[i + 1] - 1 are unused and cleared); sv: (C, 2) vec3
+    of the real type, each slot's history: [SHEAR] linear shear force [N], [ROLL] rolling moment
+    [N m]; sl: (C, 2) vec3 of the real type, each load entry's [FORCE] contact force on the
+    partner [N] and [TORQUE] moment on the partner about its centre [N m]; si: (C, 5) i32:
+    [PARTNER] particle index, [ACTIVE] 1 while in contact, [OWNER] the row's ball, [ENTRY] the
+    slot's load entry, [SOURCE] the slot whose loads entry e holds. C is the capacity.
+
+    A slot's loads are kept at its entry, not at the slot: the entries are the listed slots
+    ordered by partner, then by slot (build_reverse numbers them), so the gather reads each
+    particle's loads from consecutive entries. Read by slot, they lay scattered over the rows
+    of the particle's lower-index partners, and at 200,000 balls the gather cost 5x a ball what
+    it cost at 14,000 (docs, performance).
+
+    The attributes named after each quantity are host views by slot (shear, roll, force, torque,
+    partner, active, owner). In a periodic cell, image (C,) i32 is each pair's image code
     (tdem.solver.periodic); elsewhere it is one unused entry.
     """
 
@@ -81,10 +91,12 @@ class ContactSlots:
         self.image = scalars(ti.i32, self.capacity if periodic else 1)
         self.start = scalars(ti.i32, ball_count + 1)
         self.count = scalars(ti.i32, ball_count)
-        self.sv = vectors(self.capacity, 4)
-        self.si = scalars(ti.i32, self.capacity, 3)
-        self.shear, self.roll, self.force, self.torque = (View(self.sv, k) for k in range(4))
-        self.partner, self.active, self.owner = (View(self.si, k) for k in range(3))
+        self.sv = vectors(self.capacity, 2)
+        self.sl = vectors(self.capacity, 2)
+        self.si = scalars(ti.i32, self.capacity, 5)
+        self.shear, self.roll = View(self.sv, SHEAR), View(self.sv, ROLL)
+        self.force, self.torque = LoadView(self, FORCE), LoadView(self, TORQUE)
+        self.partner, self.active, self.owner = (View(self.si, k) for k in (PARTNER, ACTIVE, OWNER))
 
     def used(self) -> int:
         """Slots up to the end of the last row."""
@@ -100,6 +112,18 @@ class ContactSlots:
         index = np.flatnonzero(self.live())
         si = self.si.to_numpy()
         return si[index, OWNER], si[index, PARTNER], index
+
+    def entries(self) -> tuple[np.ndarray, np.ndarray]:
+        """(slot, entry) of every listed slot, on the host from the rows and partners (the order
+        build_reverse gives: by partner, then by slot), so that it holds before the reverse list
+        is rebuilt."""
+        start = self.start.to_numpy()[: self.ball_count].astype(np.int64)
+        count = self.rows().astype(np.int64)
+        slot = np.repeat(start, count) + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        order = np.argsort(self.partner.to_numpy()[slot], kind="stable")
+        entry = np.empty_like(order)
+        entry[order] = np.arange(len(order))
+        return slot, entry
 
     def rows(self) -> np.ndarray:
         """(B,) partners listed in each row (a host copy of count)."""
@@ -141,6 +165,28 @@ class ContactSlots:
         return slots
 
 
+class LoadView:
+    """A slot load (sl's FORCE or TORQUE, kept by load entry) seen by slot on the host, as a View:
+    slot k's value is at the entry ContactSlots.entries() gives it; unlisted slots read zero."""
+
+    def __init__(self, slots: ContactSlots, column: int):
+        self.slots = slots
+        self.entries = View(slots.sl, column)
+
+    def to_numpy(self) -> np.ndarray:
+        by_entry = self.entries.to_numpy()
+        slot, entry = self.slots.entries()
+        values = np.zeros_like(by_entry)
+        values[slot] = by_entry[entry]
+        return values
+
+    def from_numpy(self, values: np.ndarray) -> None:
+        slot, entry = self.slots.entries()
+        by_entry = np.zeros_like(self.entries.to_numpy())
+        by_entry[entry] = np.asarray(values)[slot]
+        self.entries.from_numpy(by_entry)
+
+
 class HistoryStash:
     """What a rebuild carries from the list it replaces: start (B + 1,), count (B,), hv (C, 2) vec3
     [SHEAR, ROLL], hi (C, 2) i32 [PARTNER, ACTIVE] (the same last indices as ContactSlots, without
@@ -173,14 +219,18 @@ def stash_history(start: I1, count: I1, sv: V2, si: I2, ball_count: ti.i32, stas
 
 
 class ReverseList:
-    """For each particle q, rev[q, 0] = how many slots name it as partner, rev[q, 1:] those slots'
-    indices, ascending. count and slot are host views."""
+    """For each particle q, rev[q, 0] = how many slots name it as partner, rev[q, 1:] the load
+    entries of those slots (ContactSlots), consecutive, in ascending slot order; first (P + 1,)
+    the first entry of each particle (an exclusive prefix sum of the counts), block_offset the
+    sum's. count and entry are host views."""
 
     def __init__(self, particle_count: int, capacity: int):
         self.capacity = capacity
         self.rev = scalars(ti.i32, particle_count, capacity + 1)
+        self.first = scalars(ti.i32, particle_count + 1)
+        self.block_offset = scalars(ti.i32, _blocks(particle_count) + 1)
         self.count = View(self.rev, cols=0)
-        self.slot = View(self.rev, cols=slice(1, None))
+        self.entry = View(self.rev, cols=slice(1, None))
 
 
 class CellGrid:
@@ -343,11 +393,11 @@ def place_partner(px: ti.template(), ps: ti.template(), skin: ti.f64, i: ti.i32,
 @ti.func
 def write_slot(slot: ti.i32, i: ti.i32, q: ti.i32, old_start: ti.template(), old_count: ti.template(),
                old_sv: ti.template(), old_si: ti.template(), sv: ti.template(), si: ti.template()):
-    """Slot ``slot`` <- the pair (i, q), its loads zero, with the history ball i's old row held for q
-    (none if it was not listed)."""
+    """Slot ``slot`` <- the pair (i, q) with the history ball i's old row held for q (none if it was
+    not listed)."""
     si[slot, PARTNER] = q
     si[slot, OWNER] = i
-    for v in ti.static(range(4)):
+    for v in ti.static(range(2)):
         sv[slot, v] = vec3(0.0)
     si[slot, ACTIVE] = 0
     for k in range(old_start[i], old_start[i] + old_count[i]):
@@ -365,8 +415,8 @@ def fill_rows(px: P2, ps: R2, ball_count: ti.i32, skin: ti.f64, origin: pos3, ce
     from count_rows' candidates where it kept them all (found), from the cells otherwise.
 
     History is copied from the old row (a HistoryStash: old_sv holds [SHEAR, ROLL]) when the
-    pair was already listed; the slot load starts at zero (the contact kernel fills active
-    slots) and the row's unused room is cleared. short[0] <- 1 when a row found more partners
+    pair was already listed, and the row's unused room is cleared (the rebuild clears the loads:
+    the contact kernel fills active slots'). short[0] <- 1 when a row found more partners
     than its room (never, by COUNT_MARGIN; the host treats it as an internal error).
     """
     # A plain flag, not a kernel-scope counter: with a counter summed inside this loop the
@@ -393,7 +443,7 @@ def fill_rows(px: P2, ps: R2, ball_count: ti.i32, skin: ti.f64, origin: pos3, ce
                                           old_sv, old_si, sv, si, short)
         count[i] = n
         for slot in range(base + n, base + room):
-            for v in ti.static(range(4)):
+            for v in ti.static(range(2)):
                 sv[slot, v] = vec3(0.0)
             si[slot, PARTNER] = 0
             si[slot, ACTIVE] = 0
@@ -401,8 +451,11 @@ def fill_rows(px: P2, ps: R2, ball_count: ti.i32, skin: ti.f64, origin: pos3, ce
 
 
 @ti.kernel
-def build_reverse(start: I1, count: I1, si: I2, ball_count: ti.i32, particle_count: ti.i32, rev: I2, needed: I1):
-    """For each particle, list the slots naming it as partner, in ascending slot order."""
+def build_reverse(start: I1, count: I1, si: I2, ball_count: ti.i32, particle_count: ti.i32, rev: I2, first: I1,
+                  block_offset: I1, needed: I1):
+    """For each particle, the slots naming it as partner in ascending slot order; then number their
+    load entries (ContactSlots): consecutive for each particle, the particles in index order. rev
+    lists the entries, si[slot, ENTRY] and si[entry, SOURCE] map between the two."""
     capacity = rev.shape[1] - 1
     for q in range(particle_count):
         rev[q, 0] = 0
@@ -429,6 +482,16 @@ def build_reverse(start: I1, count: I1, si: I2, ball_count: ti.i32, particle_cou
                 m -= 1
             rev[q, m + 1] = value
     needed[0] = most
+    for q in range(particle_count):
+        first[q] = rev[q, 0]
+    exclusive_scan(first, particle_count, block_offset)
+    for q in range(particle_count):
+        for k in range(rev[q, 0]):
+            entry = first[q] + k
+            slot = rev[q, 1 + k]
+            si[slot, ENTRY] = entry
+            si[entry, SOURCE] = slot
+            rev[q, 1 + k] = entry
 
 
 class NeighborSearch:
@@ -492,6 +555,7 @@ class NeighborSearch:
             slots = grown
         fill_rows(*grid_args, self.found, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count,
                   slots.sv, slots.si, self._needed)
+        slots.sl.fill(0.0)  # the entries are numbered anew: an inactive slot's must read zero
         if read(self._needed, 0):
             raise RuntimeError("neighbour rows: the writing pass found more partners than the counting pass")
         self.rebuild_count += 1
@@ -503,7 +567,7 @@ class NeighborSearch:
         while True:
             rev = reverse if capacity == reverse.capacity else ReverseList(self.particle_count, capacity)
             build_reverse(slots.start, slots.count, slots.si, slots.ball_count, self.particle_count, rev.rev,
-                          self._needed)
+                          rev.first, rev.block_offset, self._needed)
             needed = int(read(self._needed, 0))
             if needed <= capacity:
                 return rev

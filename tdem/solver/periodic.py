@@ -36,7 +36,7 @@ import taichi as ti
 
 from tdem.solver import laws
 from tdem.solver.launch import launcher, read
-from tdem.solver.neighbors import (ACTIVE, COUNT_MARGIN, FORCE, OWNER, PARTNER, CellGrid, ContactSlots,
+from tdem.solver.neighbors import (ACTIVE, COUNT_MARGIN, ENTRY, FORCE, OWNER, PARTNER, CellGrid, ContactSlots,
                                    HistoryStash, NeighborSearch, ReverseList, _blocks, _grown, exclusive_scan,
                                    sort_each_cell, stash_history, write_slot)
 from tdem.solver.storage import F1, F2, I1, I2, MASS, P1, P2, R2, RADIUS, V2, X, View, pos3, scalars, vectors64
@@ -271,7 +271,7 @@ def fill_rows_periodic(px: P2, ps: R2, cell: F1, ball_count: ti.i32, skin: ti.f6
                          old_start, old_count, old_sv, old_si, sv, si, image, short)
         count[i] = ti.min(n, room)
         for slot in range(base + ti.min(n, room), base + room):
-            for v in ti.static(range(4)):
+            for v in ti.static(range(2)):
                 sv[slot, v] = vec3(0.0)
             si[slot, PARTNER] = 0
             si[slot, ACTIVE] = 0
@@ -325,6 +325,7 @@ class PeriodicSearch(NeighborSearch):
             slots = grown
         fill_rows_periodic(*grid_args, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count,
                            slots.sv, slots.si, slots.image, self._needed)
+        slots.sl.fill(0.0)  # the entries are numbered anew: an inactive slot's must read zero
         if read(self._needed, 0):
             raise RuntimeError("neighbour rows: the writing pass found more partners than the counting pass")
         self.rebuild_count += 1
@@ -344,7 +345,7 @@ def cell_stress_kernel(law_key: str):
     law = laws.family_laws(law_key)[laws.BALL_BALL]
 
     @ti.kernel
-    def cell_stress(px: P2, ps: R2, start: I1, count: I1, sv: V2, si: I2, image: I1, cell: F1, params: R2,
+    def cell_stress(px: P2, ps: R2, start: I1, count: I1, sl: V2, si: I2, image: I1, cell: F1, params: R2,
                     ball_count: ti.i32, blocks_out: F2, out: F1):
         """out[0:9] <- sum over contacts of f (x) d, f the force on the partner and d the branch from the
         row's ball to the partner's image [N m]; out[9] <- sum of kn (n_z d_z)^2 [N m^2] (the servo's
@@ -359,7 +360,7 @@ def cell_stress_kernel(law_key: str):
                     if si[k, ACTIVE] == 1:
                         q = si[k, PARTNER]
                         d = px[X, q] + image_shift(image[k], cell) - xi
-                        fd += sv[k, FORCE].outer_product(d)
+                        fd += sl[si[k, ENTRY], FORCE].outer_product(d)
                         kn = ti.static(law.constants)(params, laws.BALL_BALL, ps[RADIUS, i], ps[RADIUS, q],
                                                       ps[MASS, i], ps[MASS, q]).kn
                         length = d.norm()
@@ -390,7 +391,7 @@ class CellStress:
         """((3, 3) sum of f (x) d [N m], sum of kn (n_z d_z)^2 [N m^2]) of the contacts now."""
         s, m = sim.state, sim.model
         slots = s.slots
-        launcher(cell_stress_kernel(m.law_key))(s.px, s.ps, slots.start, slots.count, slots.sv, slots.si, slots.image,
+        launcher(cell_stress_kernel(m.law_key))(s.px, s.ps, slots.start, slots.count, slots.sl, slots.si, slots.image,
                                       s.cell.cell, sim.control.params, m.ball_count, self.blocks, self.out)
         out = self.out.to_numpy()
         return out[:9].reshape(3, 3), float(out[9])

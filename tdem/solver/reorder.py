@@ -1,7 +1,7 @@
 """Balls kept near their neighbours in memory: moved into cell order when their order has decayed.
 
 The contact loop reads each listed partner's position, velocity and spin, and
-the gather each reverse slot's loads. When balls that touch sit far apart in
+writes the pair's loads to the partner's entries. When balls that touch sit far apart in
 memory, every such read misses the caches: a bed of 50,000 balls in a random
 order steps about 1.9x slower than the same bed in lattice order (docs,
 performance). Generation places balls in lattice order and a simple shear

@@ -46,7 +46,7 @@ def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
 
     @ti.kernel
     def step_kernel(# the State's arrays (State.step_arguments)
-                    px: P2, pv: V2, ps: R2, motion: F1, start: I1, count: I1, sv: V2, si: I2, rev: I2,
+                    px: P2, pv: V2, ps: R2, motion: F1, start: I1, count: I1, sv: V2, sl: V2, si: I2, rev: I2,
                     fg: P2, fv: V3, fa: I2, near: I1, rv: P2, bv: V2, bi: I2, block: P2, image: I1, cell: F1,
                     # the Model's (Model.step_arguments)
                     pebble_offset: P1, ring_mass: R1, grip_offset: P1, grip_cap: I1,
@@ -68,7 +68,7 @@ def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
             mi = ps[MASS, i]
             force = vec3(0.0)
             torque = vec3(0.0)
-            contacts.listed_contacts(law_key, periodic_cell, params, px, pv, ps, start, count, sv, si, image, cell,
+            contacts.listed_contacts(law_key, periodic_cell, params, px, pv, ps, start, count, sv, sl, si, image, cell,
                                      control, ball_count, grip_start, dt, i, xi, vi, wi, ri, mi, force, torque)
             boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, near, facet_velocity, facet_count, dt, i,
                                             xi, vi, wi, ri, mi, force, torque)
@@ -80,14 +80,14 @@ def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
         # Control values are read inside the loops that use them: a kernel-scope local
         # computed from an ndarray between two loops does not reach the second loop on
         # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
-        integrate.gather_and_integrate(periodic_cell, px, pv, ps, sv, rev, motion, control, ball_count, alpha, dt)
+        integrate.gather_and_integrate(periodic_cell, px, pv, ps, sl, rev, motion, control, ball_count, alpha, dt)
         if ti.static(periodic_cell):
             periodic.advance_cell(cell, control, dt)
         boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
         boundaries.CapGrips.advance(px, pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
                                     grip_count, serial)
         if ti.static(ring_kind == boundaries.PebbleRings.kind):
-            boundaries.PebbleRings.advance(px, pv, rv, sv, rev, pebble_offset, ring_mass, motion, ball_count,
+            boundaries.PebbleRings.advance(px, pv, rv, sl, rev, pebble_offset, ring_mass, motion, ball_count,
                                            ring_count, pebbles_per_ring, control, ring_drive, alpha, dt, serial)
         if ti.static(ring_kind == boundaries.SmoothRings.kind):
             boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, ring_drive,
@@ -290,7 +290,7 @@ class Simulation:
     def _sum_grip_loads(self) -> None:
         """CapGrips.load, summed now from the last step's slot loads (see boundaries.grip_loads)."""
         s, m = self.state, self.model
-        launcher(boundaries.grip_loads_kernel(m.law_key))(s.ps, self.control.params, s.slots.sv, s.slots.si,
+        launcher(boundaries.grip_loads_kernel(m.law_key))(s.ps, self.control.params, s.slots.sl, s.slots.si,
                                                           s.reverse.rev, m.grip_cap, s.grips.load, m.grip_start,
                                                           m.grip_count, m.facet_count)
 
@@ -320,11 +320,10 @@ class Simulation:
     def device_bytes(self) -> int:
         """Bytes of the solver's device arrays (state, contact list, reverse list, cell grid, boundaries)."""
         s = self.state
-        arrays = [s.px, s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.si, s.reverse.rev,
-                  s.planes.fg, s.planes.fv, s.planes.fa, s.planes.near, s.planes.block_load, s.rings.rv, s.rings.bv,
-                  s.rings.bi,
-                  s.rings.block, self.model.pebble_offset, self.model.ring_mass, s.slots.image, s.cell.cell,
-                  s.cell.unwrap]
+        arrays = [s.px, s.pv, s.ps, s.motion, s.slots.start, s.slots.count, s.slots.sv, s.slots.sl, s.slots.si,
+                  s.reverse.rev, s.reverse.first, s.reverse.block_offset, s.planes.fg, s.planes.fv, s.planes.fa,
+                  s.planes.near, s.planes.block_load, s.rings.rv, s.rings.bv, s.rings.bi, s.rings.block,
+                  self.model.pebble_offset, self.model.ring_mass, s.slots.image, s.cell.cell, s.cell.unwrap]
         grid = self.search.grid
         if grid is not None:
             arrays += [grid.cell_of, grid.cell_start, grid.cell_fill, grid.block_offset, grid.cell_particles]

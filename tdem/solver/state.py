@@ -96,8 +96,8 @@ class State:
         list's arrays are replaced at rebuilds: ask again after one)."""
         slots, planes, rings = self.slots, self.planes, self.rings
         return {"px": self.px, "pv": self.pv, "ps": self.ps, "motion": self.motion, "start": slots.start,
-                "count": slots.count, "sv": slots.sv, "si": slots.si, "rev": self.reverse.rev, "fg": planes.fg,
-                "fv": planes.fv, "fa": planes.fa, "near": planes.near, "rv": rings.rv, "bv": rings.bv,
+                "count": slots.count, "sv": slots.sv, "sl": slots.sl, "si": slots.si, "rev": self.reverse.rev,
+                "fg": planes.fg, "fv": planes.fv, "fa": planes.fa, "near": planes.near, "rv": rings.rv, "bv": rings.bv,
                 "bi": rings.bi, "block": rings.block, "image": slots.image, "cell": self.cell.cell}
 
     def radii(self) -> np.ndarray:

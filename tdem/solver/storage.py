@@ -8,9 +8,9 @@ array, and launches its step kernel through compute graphs
 (tdem.solver.simulation.StepGraphs), whose launches are made in C++. Particle
 arrays are quantity-major (``px[X, i]`` is particle i's position: the
 positions of neighbouring particles, which the contact loop reads, sit
-together); slot and contact arrays are slot-major (``sv[slot, FORCE]`` in the
-CSR contact list, ``fv[i, f, ...]`` for ball-facet contacts: what the gather
-reads of one slot, its force and torque, sits together). Kernels over
+together); slot and contact arrays are slot-major (``sv[slot, SHEAR]`` in the
+CSR contact list, ``sl[entry, FORCE]`` for its loads, ``fv[i, f, ...]`` for
+ball-facet contacts: what one contact reads and writes sits together). Kernels over
 ndarrays compile once per process (and are kept by Taichi's offline cache
 across processes) whatever the scene size, unlike kernels specialised on
 fields, which recompile for every new set of fields.
