@@ -27,8 +27,8 @@ vec3 = ti.math.vec3
 @ti.func
 def listed_contacts(law_key: ti.template(), cell_kind: ti.template(), params: R2, px: P2, pv: V2, ps: R2,
                     start: I1, count: I1, sv: V2, sl: V2, si: I2, image: I1, cell: F1, control: F1,
-                    ball_count: ti.i32, grip_start: ti.i32, dt: float, i: ti.i32, xi: pos3, vi: vec3, wi: vec3, ri: float, mi: float,
-                    force: ti.template(), torque: ti.template()):
+                    ball_count: ti.i32, grip_start: ti.i32, dt: float, i: ti.i32, xi: pos3, vi: vec3, wi: vec3,
+                    ri: float, mi: float, force: ti.template(), torque: ti.template()):
     """Ball i's listed pairs for one step; ``force``/``torque`` get the reactions on i. In a periodic
     cell (``cell_kind``) the partner is its listed image, moving with the affine field relative to i."""
     for k in range(start[i], start[i] + count[i]):

@@ -415,8 +415,8 @@ def fill_rows(px: P2, ps: R2, ball_count: ti.i32, skin: ti.f64, origin: pos3, ce
     from count_rows' candidates where it kept them all (found), from the cells otherwise.
 
     History is copied from the old row (a HistoryStash: old_sv holds [SHEAR, ROLL]) when the
-    pair was already listed, and the row's unused room is cleared (the rebuild clears the loads:
-    the contact kernel fills active slots'). short[0] <- 1 when a row found more partners
+    pair was already listed, and the row's unused room is cleared (the rebuild then clears the
+    loads, and the contact kernel fills those of the active slots). short[0] <- 1 when a row found more partners
     than its room (never, by COUNT_MARGIN; the host treats it as an internal error).
     """
     # A plain flag, not a kernel-scope counter: with a counter summed inside this loop the
