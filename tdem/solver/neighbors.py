@@ -166,8 +166,10 @@ class ContactSlots:
 
 
 class LoadView:
-    """A slot load (sl's FORCE or TORQUE, kept by load entry) seen by slot on the host, as a View:
-    slot k's value is at the entry ContactSlots.entries() gives it; unlisted slots read zero."""
+    """A slot load (sl's FORCE or TORQUE, kept by load entry) seen by slot on the host, as a View;
+    unlisted slots read zero. Read through the device's numbering (si[entry, SOURCE], which
+    build_reverse keeps with every list), written (a checkpoint's loads, restored before the
+    reverse list is rebuilt) through the host's, ContactSlots.entries()."""
 
     def __init__(self, slots: ContactSlots, column: int):
         self.slots = slots
@@ -175,9 +177,9 @@ class LoadView:
 
     def to_numpy(self) -> np.ndarray:
         by_entry = self.entries.to_numpy()
-        slot, entry = self.slots.entries()
+        listed = int(self.slots.rows().sum())
         values = np.zeros_like(by_entry)
-        values[slot] = by_entry[entry]
+        values[self.slots.si.to_numpy()[:listed, SOURCE]] = by_entry[:listed]
         return values
 
     def from_numpy(self, values: np.ndarray) -> None:
@@ -555,9 +557,14 @@ class NeighborSearch:
             slots = grown
         fill_rows(*grid_args, self.found, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count,
                   slots.sv, slots.si, self._needed)
-        slots.sl.fill(0.0)  # the entries are numbered anew: an inactive slot's must read zero
         if read(self._needed, 0):
             raise RuntimeError("neighbour rows: the writing pass found more partners than the counting pass")
+        return self._renumbered(slots, reverse)
+
+    def _renumbered(self, slots: ContactSlots, reverse: ReverseList) -> tuple[ContactSlots, ReverseList]:
+        """The end of a rebuild: the loads cleared (their entries are numbered anew, and an inactive
+        slot's must read zero), the reverse list and the entries made for the new list."""
+        slots.sl.fill(0.0)
         self.rebuild_count += 1
         return slots, self.reverse_for(slots, reverse)
 

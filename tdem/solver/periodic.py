@@ -325,11 +325,9 @@ class PeriodicSearch(NeighborSearch):
             slots = grown
         fill_rows_periodic(*grid_args, stash.start, stash.count, stash.hv, stash.hi, slots.start, slots.count,
                            slots.sv, slots.si, slots.image, self._needed)
-        slots.sl.fill(0.0)  # the entries are numbered anew: an inactive slot's must read zero
         if read(self._needed, 0):
             raise RuntimeError("neighbour rows: the writing pass found more partners than the counting pass")
-        self.rebuild_count += 1
-        return slots, self.reverse_for(slots, reverse)
+        return self._renumbered(slots, reverse)
 
 
 # ---------------------------------------------------------------------------------------------
