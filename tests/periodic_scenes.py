@@ -17,7 +17,7 @@ def family(emod=1.0e8, kratio=1.5, fric=0.5, rr_fric=0.1, dp_nratio=0.0, dp_srat
 
 
 def cell_sim(position, velocity, cell, *, radius=1.0e-3, spin=None, dt=1.0e-7, skin=2.0e-4, damping=0.0,
-             params=None):
+             params=None, wait_policy="passive"):
     """A Simulation of balls of ``radius`` (scalar or (N,)) in a periodic cell (Lx, Ly, Lz) [m]."""
     position = np.asarray(position, np.float64).reshape(-1, 3)
     n = len(position)
@@ -26,7 +26,7 @@ def cell_sim(position, velocity, cell, *, radius=1.0e-3, spin=None, dt=1.0e-7, s
     table = np.array([params or family()] * 3)
     model = Model(ball_count=n, radius=r, mass=m, inertia=0.4 * m * r**2, family_params=table, facet_names=(),
                   facet_normal=np.zeros((0, 3)), dt=dt, gravity=np.zeros(3), local_damping=damping, skin=skin,
-                  initial_slots=6, cell=cell, reorder=False)
+                  initial_slots=6, cell=cell, reorder=False, wait_policy=wait_policy)
     spin = np.zeros_like(position) if spin is None else np.asarray(spin, np.float64).reshape(-1, 3)
     return make_simulation(model, position, np.asarray(velocity, np.float64).reshape(-1, 3), spin,
                            np.zeros((0, 3)), np.zeros((0, 3)))

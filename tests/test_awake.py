@@ -114,7 +114,7 @@ def test_helpers_end_on_their_own_when_the_run_is_killed():
 
 def test_an_unknown_policy_is_refused_naming_the_key():
     with pytest.raises(ConfigError, match=r"simulation\.wait_policy"):
-        load_text('[simulation]\nwait_policy = "spin"\n[[balls]]\nposition = [0.0, 0.0, 0.0]\nradius = 1e-3\n')
+        load_text('[simulation]\nwait_policy = "busy"\n[[balls]]\nposition = [0.0, 0.0, 0.0]\nradius = 1e-3\n')
     with pytest.raises(ValueError, match="wait_policy"):
-        with awake.kept_awake("spin", "cpu"):
+        with awake.kept_awake("busy", "cpu"):
             pass

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import scenes
+from tdem.config import WAIT_POLICIES
 
 HALF = 1000  # steps before the export and after it
 
@@ -140,22 +141,24 @@ def test_cli_runs_are_identical(tmp_path):
     text = box_scene_toml(n=40, seed=5, steps=300, record_every=50)
     cfg = tmp_path / "case.toml"
     cfg.write_text(text)
-    outs = [tmp_path / "a", tmp_path / "b"]
-    # Either wait policy (tdem.solver.awake): the helpers that keep cores awake change no result.
+    outs = [tmp_path / policy for policy in WAIT_POLICIES]
+    # Every wait policy, the three runs at once (tdem.solver.step, tdem.solver.awake): a team of workers
+    # and the helpers that keep cores awake change no result, and a team sharing the cores finishes.
     procs = [subprocess.Popen([sys.executable, "-m", "tdem.cli", "run", str(cfg), "--out", str(out),
                                "--set", f"simulation.wait_policy={policy}"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for out, policy in zip(outs, ("active", "passive"))]
+             for out, policy in zip(outs, WAIT_POLICIES)]
     for proc in procs:
         _, stderr = proc.communicate(timeout=300)
         assert proc.returncode == 0, stderr
     files = [h5py.File(out / "results.h5", "r") for out in outs]
     try:
-        a, b = (f["trajectory"] for f in files)
-        assert set(a) == {"time", "position", "velocity", "angular_velocity"} == set(b)
-        for name in a:
-            assert a[name].shape == b[name].shape and a[name].dtype == b[name].dtype
-            assert a[name][()].tobytes() == b[name][()].tobytes(), name
+        a, *others = (f["trajectory"] for f in files)
+        for b in others:
+            assert set(a) == {"time", "position", "velocity", "angular_velocity"} == set(b)
+            for name in a:
+                assert a[name].shape == b[name].shape and a[name].dtype == b[name].dtype
+                assert a[name][()].tobytes() == b[name][()].tobytes(), name
         # 300 steps recorded every 50, plus the initial state at step 0.
         assert a["time"].shape == (7,) and a["position"].shape == (7, 40, 3)
         np.testing.assert_allclose(a["time"][()], np.arange(7) * 50 * 5.0e-6, rtol=1e-12)

@@ -57,14 +57,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--wait-policy", default=SimulationConfig().wait_policy, choices=WAIT_POLICIES,
-                        help="how idle cores wait between the step's loops (simulation.wait_policy, tdem.solver.awake)")
+                        help="how the workers wait for each other (simulation.wait_policy)")
     parser.add_argument("--shuffle", action="store_true",
                         help="give the balls in a random order (tdem.solver.reorder moves them into cell order)")
     parser.add_argument("--no-reorder", action="store_true",
                         help="keep the balls in the order given (neighbors.reorder = false: what a random order costs)")
     parser.add_argument("--chunks", type=int, default=10, help="timed chunks; the median and the best are reported")
     parser.add_argument("--profile", action="store_true",
-                        help="also print Taichi's kernel profiler table for the timed steps (device time per task)")
+                        help="also print Taichi's kernel profiler table for the timed steps (device time per task; "
+                             "with --wait-policy passive each phase of the step is a task of its own)")
     args = parser.parse_args()
 
     from tdem.solver import awake, runtime
@@ -77,7 +78,8 @@ def main() -> None:
 def timed_run(args) -> None:
     import taichi as ti
 
-    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle, args.shuffle, not args.no_reorder)
+    sim, box, compile_s, prep_s = build_bed(args.n, args.seed, args.settle, args.shuffle, not args.no_reorder,
+                                                  args.wait_policy)
 
     n = args.n
     contacts_pp = 2.0 * sim.contact_count() / n

@@ -74,12 +74,13 @@ def child(args) -> None:
     import taichi as ti
 
     from tdem.apparatus.bed import build_bed
-    from tdem.solver import runtime, simulation
+    from tdem.solver import runtime, simulation, step
 
     runtime.init("cpu", profile=True)
-    sim, _, _, _ = build_bed(args.n, 1, args.settle)
+    # One parallel loop a phase ("passive"), so that the profiler times the contact loop on its own.
+    sim, _, _, _ = build_bed(args.n, 1, args.settle, wait_policy="passive")
     patch(args.child)
-    simulation.step_kernel.cache_clear()
+    step.step_kernel.cache_clear()
     simulation.step_graphs.cache_clear()
     sim.step(1)  # compiles the variant
     ti.sync()

@@ -45,7 +45,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     parser.add_argument("--wait-policy", default=SimulationConfig().wait_policy, choices=WAIT_POLICIES,
-                        help="how idle cores wait between the step's loops (simulation.wait_policy, tdem.solver.awake)")
+                        help="how the workers wait for each other (simulation.wait_policy)")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     if not sizes or min(sizes) < 1 or args.rounds < 1 or args.work < 1:
@@ -63,7 +63,7 @@ def timed_run(args, sizes: list[int]) -> None:
 
     beds = {}
     for n in sizes:
-        sim, box, compile_s, prep_s = build_bed(n, args.seed, args.settle)
+        sim, box, compile_s, prep_s = build_bed(n, args.seed, args.settle, wait_policy=args.wait_policy)
         beds[n] = sim
         print(f"built {n} balls (box {box * 1e3:.1f} mm) in {prep_s:.1f} s", flush=True)
 

@@ -16,7 +16,7 @@ import tomllib
 import numpy as np
 
 
-def build_config_text(box: float, height: float, reorder: bool = True) -> str:
+def build_config_text(box: float, height: float, reorder: bool = True, wait_policy: str | None = None) -> str:
     facets = []
     for name, point, normal in (("x_low", (-box / 2, 0, 0), (1, 0, 0)), ("x_high", (box / 2, 0, 0), (-1, 0, 0)),
                                 ("y_low", (0, -box / 2, 0), (0, 1, 0)), ("y_high", (0, box / 2, 0), (0, -1, 0)),
@@ -27,6 +27,7 @@ def build_config_text(box: float, height: float, reorder: bool = True) -> str:
 [simulation]
 dt = 1.0e-6
 gravity = [0.0, 0.0, -9.81]
+{"" if wait_policy is None else f'wait_policy = "{wait_policy}"'}
 [damping]
 local = 0.7
 [contact.ball_ball]
@@ -50,11 +51,13 @@ EXPANSION_INCREMENTS = 6  # radius expansion of the lattice in this many increme
 EXPANSION_STEPS = 300  # ... each followed by this many steps
 
 
-def build_bed(n: int, seed: int, settle: int, shuffle: bool = False, reorder: bool = True):
+def build_bed(n: int, seed: int, settle: int, shuffle: bool = False, reorder: bool = True,
+              wait_policy: str | None = None):
     """The bench's bed: n balls on a lattice in a box of six facets, expanded to porosity ~0.40 and
     settled under gravity for ``settle`` steps; with ``shuffle`` the balls are given in a random
     order (a packing listed in any order: tdem.solver.reorder moves them into cell order at a rebuild once
-    the bed is dense enough to judge, unless ``reorder`` is False: neighbors.reorder). Returns
+    the bed is dense enough to judge, unless ``reorder`` is False: neighbors.reorder); ``wait_policy``
+    is simulation.wait_policy (None: its default). Returns
     (simulation, box side [m], compile seconds, preparation seconds). Taichi must be initialised."""
     from tdem import config
     from tdem.apparatus import placement
@@ -68,7 +71,7 @@ def build_bed(n: int, seed: int, settle: int, shuffle: bool = False, reorder: bo
     domain = placement.Box((-box / 2, -box / 2, 0.0), (box / 2, box / 2, box))
     # Balls are placed here, not listed: build the sections without the whole-run checks.
     problems: list[str] = []
-    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box, reorder)), "", problems)
+    cfg = config.build(config.Config, tomllib.loads(build_config_text(box, box, reorder, wait_policy)), "", problems)
     assert not problems, problems
     scale = placement.initial_scale(radius, domain)
     position = placement.place_on_lattice(radius, domain, scale, rng)

@@ -49,7 +49,7 @@ LIVE_COLORS = ("displacement", "velocity", "stage")  # viz.color_by
 RENDER_COLORS = ("displacement", "velocity", "radius")  # tdem render --color-by (snapshots have radii, no stage)
 FORCE_SELECTIONS = ("all", "above_mean", "none")  # viz.forces: contacts rerun logs
 FRAME_FORCE_SELECTIONS = ("all", "above_mean")  # contacts a force frame draws
-WAIT_POLICIES = ("active", "passive")  # simulation.wait_policy: how idle cores wait (tdem.solver.awake)
+WAIT_POLICIES = ("spin", "passive", "active")  # simulation.wait_policy (tdem.solver.step, tdem.solver.awake)
 SPECIMEN_KINDS = ("cylinder", "periodic")  # specimen.kind: the apparatus, or a periodic cell (tdem.apparatus.cell)
 RING_GEOMETRIES = ("pebble", "smooth")  # ring.kind: clumps of pebbles or exact cylinder bands
 RING_MOTIONS = ("free", "driven")  # ring.motion: what moves the rings in shear (tdem.apparatus.rings)
@@ -68,11 +68,13 @@ class SimulationConfig:
                             "meet) in float64, contact forces, springs, velocities, spins and the law's "
                             "arithmetic in float32, for GPUs with slow float64 (explanation/performance)")
     seed: int = _f(0, min=0, max=2**63 - 1, doc="seed for every random choice of the run")
-    wait_policy: str = _f("passive", choices=WAIT_POLICIES,
-                          doc="arch cpu on Linux: \"passive\" lets idle cores sleep between the step's loops; "
-                              "\"active\" keeps a lowest-priority spinner on each core so that Taichi's workers "
-                              "wake at once, which pays only on some VMs (tools/wait_policy.py tells); results "
-                              "are the same")
+    wait_policy: str = _f("spin", choices=WAIT_POLICIES,
+                          doc="arch cpu: how Taichi's workers wait for each other. \"spin\" (x86-64 Linux; "
+                              "elsewhere \"passive\"): the step's loops run by a team of workers, a run of steps "
+                              "a launch, and a worker waiting for the others spins, then yields its core; "
+                              "\"passive\": one launch a loop, idle workers sleep between the loops; "
+                              "\"active\": \"passive\" with a lowest-priority spinner on each core. Results "
+                              "are the same bit for bit (explanation/performance)")
 
 
 @dataclass(frozen=True, kw_only=True)

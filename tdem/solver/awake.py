@@ -1,21 +1,19 @@
-"""Keeping the CPU's cores awake while Taichi's worker threads wait (``simulation.wait_policy``).
+"""Keeping the CPU's cores awake while Taichi's worker threads wait (``simulation.wait_policy = "active"``).
 
-Taichi's CPU backend runs each parallel loop of a kernel on a thread pool
-whose workers sleep on a condition variable until the next loop; the step
-kernel's contact loop and gather are parallel loops, so every worker is put
-to sleep and woken twice a step, thousands of times a second. A core left with
-nothing to run goes idle, and on a virtual machine an idle vCPU may halt: the
-next wake-up then waits for the host to schedule that vCPU again, tens to
-hundreds of microseconds. OpenMP runtimes spin a while before they sleep
-(``OMP_WAIT_POLICY=active``) and MPI ranks poll busily, so their cores never
-idle between loops; Taichi's pool has no such setting.
+With ``wait_policy = "passive"`` (and "active") each phase of the step is a parallel loop of
+Taichi's CPU thread pool, whose workers sleep on a condition variable until the next loop: every
+worker is put to sleep and woken twice a step, thousands of times a second. A core left with
+nothing to run goes idle, and on a virtual machine an idle vCPU may halt: the next wake-up then
+waits for the host to schedule that vCPU again, tens to hundreds of microseconds. OpenMP runtimes
+spin a while before they sleep (``OMP_WAIT_POLICY=active``) and MPI ranks poll busily, so their
+cores never idle between loops; Taichi's pool has no such setting. The default, ``"spin"``, does
+without the pool's sleeps altogether (tdem.solver.step: a team of workers a run of steps).
 
 ``wait_policy = "active"`` keeps one helper process per worker thread spinning
 at ``SCHED_IDLE``, Linux's lowest scheduling class, so that a core never idles.
 It pays only where an idle core is slow to wake and the scheduler really gives
 the helpers nothing but idle time; where either fails, the helpers cost (see the
-performance docs: ``tools/wait_policy.py`` measures both on the machine at hand).
-The default is therefore ``"passive"``: no helper, idle cores sleep.
+performance docs: ``tools/wait_policy.py`` measures the policies on the machine at hand).
 
 The helpers stay in the run's session: Linux's scheduler autogroups (on by
 default in Ubuntu's and Fedora's kernels) group tasks by session and share the

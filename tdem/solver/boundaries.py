@@ -426,15 +426,34 @@ class SmoothRings(Rings):
     @ti.func
     def advance(rv: P2, bv: V2, bi: I2, block: P2, ring_mass: R1, ball_count: ti.i32, ring_count: ti.i32,
                 control: F1, drive: P1, alpha: ti.f64, dt: ti.f64):
+        for pair in range(SmoothRings.pairs(ball_count, ring_count)):
+            SmoothRings.block_sum(bv, bi, block, ball_count, ring_count, pair)
+        SmoothRings.move(rv, block, ring_mass, ball_count, ring_count, control, drive, alpha, dt)
+
+    @staticmethod
+    @ti.func
+    def pairs(ball_count: ti.i32, ring_count: ti.i32) -> ti.i32:
+        """How many (block of balls, ring) partial sums ``block_sum`` makes."""
+        return (ball_count + BLOCK - 1) // BLOCK * ring_count
+
+    @staticmethod
+    @ti.func
+    def block_sum(bv: V2, bi: I2, block: P2, ball_count: ti.i32, ring_count: ti.i32, pair: ti.i32):
+        """block[b, r] <- the load of block b's balls on ring r (``pair`` = b * ring_count + r)."""
+        b = pair // ring_count
+        r = pair % ring_count
+        partial = pos3(0.0)
+        for i in range(b * BLOCK, ti.min(ball_count, (b + 1) * BLOCK)):
+            if bi[i, RING] == r:
+                partial -= bv[i, FORCE]
+        block[b, r] = partial
+
+    @staticmethod
+    @ti.func
+    def move(rv: P2, block: P2, ring_mass: R1, ball_count: ti.i32, ring_count: ti.i32, control: F1, drive: P1,
+             alpha: ti.f64, dt: ti.f64):
+        """Each ring's load, its blocks' partial sums in block order, then its motion."""
         blocks = (ball_count + BLOCK - 1) // BLOCK
-        for pair in range(blocks * ring_count):
-            b = pair // ring_count
-            r = pair % ring_count
-            partial = pos3(0.0)
-            for i in range(b * BLOCK, ti.min(ball_count, (b + 1) * BLOCK)):
-                if bi[i, RING] == r:
-                    partial -= bv[i, FORCE]
-            block[b, r] = partial
         for r in range(ring_count):
             force = pos3(0.0)
             for b in range(blocks):

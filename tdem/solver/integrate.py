@@ -26,14 +26,8 @@ vec3 = ti.math.vec3
 @ti.func
 def gather_and_integrate(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sl: V2, rev: I2, motion: F1,
                          control: F1, ball_count: ti.i32, alpha: float, dt: ti.f64):
-    """Sum each ball's loads in a fixed order (own sums, then its load entries: its slots ascending), then
-    integrate it.
+    """Every ball's ``gather_ball``, one parallel loop.
 
-    In a periodic cell (``cell_kind``) v is the velocity relative to the cell's affine field, which
-    carries the ball along too (tdem.solver.periodic): damping acts on v alone. Loads and velocities
-    are of the real type, positions f64: x += v dt in f64.
-
-    pv[NET_FORCE, j] <- undamped resultant incl. gravity [N] (unbalanced-force measures).
     motion[0] <- max displacement since the last rebuild [m] (rebuild trigger),
     motion[1] <- max speed [m/s] seen since it was last reset.
     """
@@ -42,28 +36,44 @@ def gather_and_integrate(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sl: V
     max_displacement_sq = ti.f64(0.0)
     max_speed_sq = ti.f64(0.0)
     for j in range(ball_count):
-        gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
-        force = pv[BALL_FORCE, j]
-        torque = pv[BALL_TORQUE, j]
-        for k in range(rev[j, 0]):
-            entry = rev[j, 1 + k]
-            force += sl[entry, FORCE]
-            torque += sl[entry, TORQUE]
-        mass = ps[MASS, j]
-        force += mass * gravity
-        pv[NET_FORCE, j] = force
-        v = pv[VEL, j] + damped(force, pv[VEL, j], alpha) / mass * dt
-        w = pv[W, j] + damped(torque, pv[W, j], alpha) / ps[INERTIA, j] * dt
-        x = px[X, j] + v * dt
-        if ti.static(cell_kind):
-            x += periodic.affine_velocity(control, px[X, j][2]) * dt
-        pv[VEL, j] = ti.cast(v, float)
-        pv[W, j] = ti.cast(w, float)
-        px[X, j] = x
-        ti.atomic_max(max_displacement_sq, (x - px[REF, j]).norm_sqr())
-        ti.atomic_max(max_speed_sq, v.norm_sqr())
+        displacement_sq, speed_sq = gather_ball(cell_kind, px, pv, ps, sl, rev, control, alpha, dt, j)
+        ti.atomic_max(max_displacement_sq, displacement_sq)
+        ti.atomic_max(max_speed_sq, speed_sq)
     motion[0] = ti.max(motion[0], ti.sqrt(max_displacement_sq))
     motion[1] = ti.max(motion[1], ti.sqrt(max_speed_sq))
+
+
+@ti.func
+def gather_ball(cell_kind: ti.template(), px: P2, pv: V2, ps: R2, sl: V2, rev: I2, control: F1, alpha: float,
+                dt: ti.f64, j: ti.i32):
+    """Sum ball j's loads in a fixed order (own sums, then its load entries: its slots ascending), then
+    integrate it; return its squared displacement since the last rebuild and squared speed.
+
+    In a periodic cell (``cell_kind``) v is the velocity relative to the cell's affine field, which
+    carries the ball along too (tdem.solver.periodic): damping acts on v alone. Loads and velocities
+    are of the real type, positions f64: x += v dt in f64.
+
+    pv[NET_FORCE, j] <- undamped resultant incl. gravity [N] (unbalanced-force measures).
+    """
+    gravity = vec3(control[GRAVITY], control[GRAVITY + 1], control[GRAVITY + 2])
+    force = pv[BALL_FORCE, j]
+    torque = pv[BALL_TORQUE, j]
+    for k in range(rev[j, 0]):
+        entry = rev[j, 1 + k]
+        force += sl[entry, FORCE]
+        torque += sl[entry, TORQUE]
+    mass = ps[MASS, j]
+    force += mass * gravity
+    pv[NET_FORCE, j] = force
+    v = pv[VEL, j] + damped(force, pv[VEL, j], alpha) / mass * dt
+    w = pv[W, j] + damped(torque, pv[W, j], alpha) / ps[INERTIA, j] * dt
+    x = px[X, j] + v * dt
+    if ti.static(cell_kind):
+        x += periodic.affine_velocity(control, px[X, j][2]) * dt
+    pv[VEL, j] = ti.cast(v, float)
+    pv[W, j] = ti.cast(w, float)
+    px[X, j] = x
+    return (x - px[REF, j]).norm_sqr(), v.norm_sqr()
 
 
 @ti.kernel

@@ -13,7 +13,7 @@ import taichi as ti
 
 from tdem.solver import laws, storage
 from tdem.solver.boundaries import RingGeometry
-from tdem.config import Config, ContactFamilyConfig
+from tdem.config import Config, ContactFamilyConfig, SimulationConfig
 
 from tdem.solver.neighbors import INITIAL_SLOTS_PER_BALL
 from tdem.solver.laws import BALL_BALL, BALL_FACET, BALL_PEBBLE, FAMILY_NAMES  # noqa: F401 - rows of family_params
@@ -49,6 +49,8 @@ class Model:
     laws: the tdem.solver.laws.LAWS entry of each family, chosen at compile time.
     facet_names; facet_normal: (F, 3) f64 unit normals pointing into the domain.
     dt [s], gravity (3,) [m/s^2], local_damping [-], skin [m].
+    wait_policy: simulation.wait_policy ("spin": on the CPU the step's phases run by a team of workers,
+    tdem.solver.step.team_kernel).
     rings: the ring stack, or None; pebble_offset (Q,) vec3 and ring_mass (R,) f64 on the device.
     cell: (Lx, Ly, Lz) [m] of a periodic cell (tdem.solver.periodic: balls only, no facets, rings or
     grips), or None.
@@ -59,7 +61,7 @@ class Model:
                  facet_normal: np.ndarray, dt: float, gravity: np.ndarray, local_damping: float, skin: float,
                  initial_slots: int, rings: "RingGeometry | None" = None, grips=None,
                  law_names: tuple[str, str, str] = ("rrlinear",) * 3, reorder: bool = True,
-                 cell: tuple[float, float, float] | None = None):
+                 cell: tuple[float, float, float] | None = None, wait_policy: str = SimulationConfig().wait_policy):
         self.ball_count = int(ball_count)
         self.initial_radius = np.asarray(radius, np.float64)
         self.initial_mass = np.asarray(mass, np.float64)
@@ -73,6 +75,7 @@ class Model:
         self.skin = float(skin)
         self.initial_slots = int(initial_slots)
         self.reorder = bool(reorder)  # tdem.solver.reorder may move the balls into cell order
+        self.wait_policy = wait_policy  # "spin": the step's phases by a team of CPU workers (tdem.solver.step)
         self.rings = rings
         self.cell = None if cell is None else tuple(float(c) for c in cell)
         if self.cell is not None and (rings is not None or grips is not None or len(self.facet_names)):
@@ -175,6 +178,7 @@ def build_model(config: Config, ball_radius: np.ndarray, ball_density: np.ndarra
         rings=rings,
         grips=grips,
         cell=cell,
+        wait_policy=config.simulation.wait_policy,
     )
 
 

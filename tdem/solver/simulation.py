@@ -1,4 +1,4 @@
-"""The time stepper: neighbours (when the skin is used up), then one fused kernel a step.
+"""The time stepper: neighbours (when the skin is used up), then the step kernels (tdem.solver.step).
 
 The step kernel (warp.sim's shape: a static Model, a State that changes, a
 Control the stages write) runs, in order: every ball's listed contacts and
@@ -9,7 +9,8 @@ passed about fifty. There is no host round-trip in a step: the rebuild
 check reads the device's displacement
 record only every few steps, as many as the fastest particle allows (it may
 use at most a quarter of the remaining half-skin a step at twice its last
-speed), never more than MAX_CHECK_INTERVAL.
+speed), never more than MAX_CHECK_INTERVAL. Those steps are one launch of the
+team kernel (wait_policy "spin" on the CPU), or one compute graph of step kernels.
 """
 
 
@@ -19,81 +20,13 @@ import math
 import numpy as np
 import taichi as ti
 
-from tdem.solver import boundaries, contacts, integrate, neighbors, periodic, reorder, runtime
+from tdem.solver import boundaries, integrate, neighbors, periodic, reorder, step as stepping
 from tdem.solver.launch import check_arguments, launcher, read, read_vector
 from tdem.config import Config
-from tdem.solver.storage import BALL_FORCE, BALL_TORQUE, F1, I1, I2, MASS, P1, P2, R1, R2, RADIUS, V2, V3, W, X
-from tdem.solver.storage import V as VEL
 from tdem.solver.model import Model, build_model
 from tdem.solver.state import Control, State
 
 MAX_CHECK_INTERVAL = 20
-vec3 = ti.math.vec3
-
-
-@functools.cache
-def step_kernel(law_key: str, ring_kind: int, periodic_cell: bool = False):
-    """The step kernel of a law key (tdem.solver.laws.family_laws), a ring kind (boundaries.RING_KINDS)
-    and whether the balls are in a periodic cell (tdem.solver.periodic), built once per process
-    (compile-time choices closed over, not template arguments: a compute graph takes only ndarrays
-    and scalars).
-
-    On the CPU the boundaries' loops after the gather (grips, rings, pebbles: at most a few
-    thousand light iterations) run serially on the launching thread: handing a loop to Taichi's
-    thread pool costs tens of microseconds, more than their work. On a GPU they stay parallel.
-    """
-    serial = runtime.active_arch() in (None, "cpu")
-
-    @ti.kernel
-    def step_kernel(# the State's arrays (State.step_arguments)
-                    px: P2, pv: V2, ps: R2, motion: F1, start: I1, count: I1, sv: V2, sl: V2, si: I2, rev: I2,
-                    fg: P2, fv: V3, fa: I2, near: I1, rv: P2, bv: V2, bi: I2, block: P2, image: I1, cell: F1,
-                    # the Model's (Model.step_arguments)
-                    pebble_offset: P1, ring_mass: R1, grip_offset: P1, grip_cap: I1,
-                    ball_count: ti.i32, facet_count: ti.i32, ring_count: ti.i32, pebbles_per_ring: ti.i32,
-                    grip_start: ti.i32, grip_count: ti.i32, ring_height: ti.f64, ring_radius: ti.f64, alpha: ti.f64,
-                    dt: ti.f64,
-                    # the Control's (Control.step_arguments)
-                    facet_velocity: P1, ring_drive: P1, grip_shift: P1, params: R2, control: F1):
-        """One time step of the whole model: contacts, gather and integration, boundary motion.
-
-        Launched by name (Simulation.step_arguments: the three bundles' arguments; a graph takes
-        only ndarrays and scalars), never by position.
-        """
-        for i in range(ball_count):
-            xi = px[X, i]
-            vi = pv[VEL, i]
-            wi = pv[W, i]
-            ri = ps[RADIUS, i]
-            mi = ps[MASS, i]
-            force = vec3(0.0)
-            torque = vec3(0.0)
-            contacts.listed_contacts(law_key, periodic_cell, params, px, pv, ps, start, count, sv, sl, si, image, cell,
-                                     control, ball_count, grip_start, dt, i, xi, vi, wi, ri, mi, force, torque)
-            boundaries.Planes.ball_contacts(law_key, params, fg, fv, fa, near, facet_velocity, facet_count, dt, i,
-                                            xi, vi, wi, ri, mi, force, torque)
-            if ti.static(ring_kind == boundaries.SmoothRings.kind):
-                boundaries.SmoothRings.ball_contacts(law_key, params, rv, bv, bi, ring_mass, ring_count, ring_height,
-                                                     ring_radius, dt, i, xi, vi, wi, ri, mi, force, torque)
-            pv[BALL_FORCE, i] = force
-            pv[BALL_TORQUE, i] = torque
-        # Control values are read inside the loops that use them: a kernel-scope local
-        # computed from an ndarray between two loops does not reach the second loop on
-        # the SPIR-V backends (Vulkan, Metal): the whole launch then does nothing.
-        integrate.gather_and_integrate(periodic_cell, px, pv, ps, sl, rev, motion, control, ball_count, alpha, dt)
-        if ti.static(periodic_cell):
-            periodic.advance_cell(cell, control, dt)
-        boundaries.Planes.advance(fg, facet_velocity, facet_count, dt)
-        boundaries.CapGrips.advance(px, pv, fg, facet_velocity, grip_shift, grip_offset, grip_cap, motion, grip_start,
-                                    grip_count, serial)
-        if ti.static(ring_kind == boundaries.PebbleRings.kind):
-            boundaries.PebbleRings.advance(px, pv, rv, sl, rev, pebble_offset, ring_mass, motion, ball_count,
-                                           ring_count, pebbles_per_ring, control, ring_drive, alpha, dt, serial)
-        if ti.static(ring_kind == boundaries.SmoothRings.kind):
-            boundaries.SmoothRings.advance(rv, bv, bi, block, ring_mass, ball_count, ring_count, control, ring_drive,
-                                           alpha, dt)
-
-    return step_kernel
 
 
 class StepGraphs:
@@ -121,7 +54,7 @@ class StepGraphs:
 @functools.cache
 def step_graphs(law_key: str, ring_kind: int, periodic_cell: bool = False) -> StepGraphs:
     """The StepGraphs of step_kernel(law_key, ring_kind, periodic_cell), built once per process."""
-    return StepGraphs(step_kernel(law_key, ring_kind, periodic_cell))
+    return StepGraphs(stepping.step_kernel(law_key, ring_kind, periodic_cell))
 
 
 class Simulation:
@@ -141,6 +74,17 @@ class Simulation:
         self._plane_travel = math.inf
         self._model_arguments = model.step_arguments()  # static: built once
         check_arguments(self._kernel(), self.step_arguments())
+        self.team = 0
+        self._team_sync = None
+        self.set_wait_policy(model.wait_policy)
+
+    def set_wait_policy(self, policy: str) -> None:
+        """How the step's workers wait (simulation.wait_policy): with "spin" on the CPU of x86-64 Linux a
+        team of ``team`` workers runs each run of steps in one launch (tdem.solver.step); otherwise
+        ``team`` is 0 and each phase is a parallel loop. The results are the same bit for bit."""
+        self.team = stepping.team_size() if policy == "spin" and stepping.team_ready() else 0
+        if self.team and self._team_sync is None:
+            self._team_sync = ti.ndarray(ti.i32, shape=stepping.SYNC_WORDS)
 
     @property
     def time(self) -> float:
@@ -230,13 +174,20 @@ class Simulation:
                 self._check_neighbors()
             steps = min(count, s.steps_to_check)
             self._planes_travel(steps)
-            self._graphs().run(self.step_arguments(), steps)
+            if self.team:
+                self._team().run({**self.step_arguments(), "steps": steps, "sync": self._team_sync, "zero": 0})
+            else:
+                self._graphs().run(self.step_arguments(), steps)
             s.steps_to_check -= steps
             s.step += steps
             count -= steps
 
     def _kernel(self):
-        return step_kernel(self.model.law_key, self.state.rings.kind, self.model.periodic)
+        return stepping.step_kernel(self.model.law_key, self.state.rings.kind, self.model.periodic)
+
+    def _team(self):
+        kernel = stepping.team_kernel(self.model.law_key, self.state.rings.kind, self.model.periodic, self.team)
+        return launcher(kernel)
 
     def _graphs(self) -> StepGraphs:
         return step_graphs(self.model.law_key, self.state.rings.kind, self.model.periodic)
