@@ -424,14 +424,6 @@ class SmoothRings(Rings):
 
     @staticmethod
     @ti.func
-    def advance(rv: P2, bv: V2, bi: I2, block: P2, ring_mass: R1, ball_count: ti.i32, ring_count: ti.i32,
-                control: F1, drive: P1, alpha: ti.f64, dt: ti.f64):
-        for pair in range(SmoothRings.pairs(ball_count, ring_count)):
-            SmoothRings.block_sum(bv, bi, block, ball_count, ring_count, pair)
-        SmoothRings.move(rv, block, ring_mass, ball_count, ring_count, control, drive, alpha, dt)
-
-    @staticmethod
-    @ti.func
     def pairs(ball_count: ti.i32, ring_count: ti.i32) -> ti.i32:
         """How many (block of balls, ring) partial sums ``block_sum`` makes."""
         return (ball_count + BLOCK - 1) // BLOCK * ring_count
