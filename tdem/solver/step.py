@@ -36,7 +36,10 @@ from tdem.solver.storage import V as VEL
 vec3 = ti.math.vec3
 
 TEAM_SPAN = 512  # Taichi's smallest CPU task (see above): one worker's iteration and 511 empty ones
-CHUNK = 64  # balls a worker takes at a time: ~10 us of contacts, the most a phase can be out of balance
+CHUNK = 256  # balls a worker takes at a time: ~40 us of contacts, the most a phase can be out of balance.
+# Against 64 (tools/team_chunk.py): 1.075 and 1.085 at 50,000 balls (fewer cache lines written by
+# both workers), 0.98-1.13 at 14,000 (median 1.02 of six runs), 1.00 at 2,000; 1,024 against 256 1.01
+# at 50,000.
 SPINS = 2000  # atomic reads a waiting worker spins (tens of us) before it yields its core at each read
 # The team's shared words, each on a cache line of its own (16 i32): arrivals at barriers,
 # barriers passed, the contact and gather phases' next chunk.
@@ -172,10 +175,10 @@ def barrier(sync: ti.template(), team: ti.template(), passed: ti.i32, libc: ti.t
 
 
 @functools.cache
-def team_kernel(law_key: str, ring_kind: int, periodic_cell: bool, team: int):
-    """``steps`` steps of step_kernel's model in one launch by a team of ``team`` CPU workers (module
-    docstring); its arguments are step_kernel's, ``steps``, the team's ``sync`` words (SYNC_WORDS
-    i32, any values) and ``zero`` (0)."""
+def team_kernel(law_key: str, ring_kind: int, periodic_cell: bool, team: int, chunk: int = CHUNK):
+    """``steps`` steps of step_kernel's model in one launch by a team of ``team`` CPU workers taking
+    ``chunk`` balls at a time (module docstring; tools/team_chunk.py times other chunks); its arguments
+    are step_kernel's, ``steps``, the team's ``sync`` words (SYNC_WORDS i32, any values) and ``zero`` (0)."""
     libc = _libc()
 
     @ti.kernel
@@ -194,14 +197,14 @@ def team_kernel(law_key: str, ring_kind: int, periodic_cell: bool, team: int):
             if u % TEAM_SPAN == 0:
                 worker = u // TEAM_SPAN
                 passed = 0
-                chunks = (ball_count + CHUNK - 1) // CHUNK
+                chunks = (ball_count + chunk - 1) // chunk
                 gather_chunks = chunks
                 if ti.static(ring_kind == boundaries.SmoothRings.kind):
-                    gather_chunks += (boundaries.SmoothRings.pairs(ball_count, ring_count) + CHUNK - 1) // CHUNK
+                    gather_chunks += (boundaries.SmoothRings.pairs(ball_count, ring_count) + chunk - 1) // chunk
                 for _ in range(steps):
                     c = ti.atomic_add(sync[NEXT_CONTACT], 1)
                     while c < chunks:
-                        for i in range(c * CHUNK, ti.min(ball_count, (c + 1) * CHUNK)):
+                        for i in range(c * chunk, ti.min(ball_count, (c + 1) * chunk)):
                             ball_loads(law_key, ring_kind, periodic_cell, px, pv, ps, start, count, sv, sl, si, fg,
                                        fv, fa, near, rv, bv, bi, image, cell, ring_mass, ball_count, facet_count,
                                        ring_count, grip_start, ring_height, ring_radius, dt, facet_velocity, params,
@@ -214,7 +217,7 @@ def team_kernel(law_key: str, ring_kind: int, periodic_cell: bool, team: int):
                     c = ti.atomic_add(sync[NEXT_GATHER], 1)
                     while c < gather_chunks:
                         if c < chunks:
-                            for j in range(c * CHUNK, ti.min(ball_count, (c + 1) * CHUNK)):
+                            for j in range(c * chunk, ti.min(ball_count, (c + 1) * chunk)):
                                 displacement_sq, speed_sq = integrate.gather_ball(periodic_cell, px, pv, ps, sl, rev,
                                                                                   control, alpha, dt, j)
                                 max_displacement_sq = ti.max(max_displacement_sq, displacement_sq)
@@ -222,7 +225,7 @@ def team_kernel(law_key: str, ring_kind: int, periodic_cell: bool, team: int):
                         else:
                             if ti.static(ring_kind == boundaries.SmoothRings.kind):
                                 pairs = boundaries.SmoothRings.pairs(ball_count, ring_count)
-                                for pair in range((c - chunks) * CHUNK, ti.min(pairs, (c - chunks + 1) * CHUNK)):
+                                for pair in range((c - chunks) * chunk, ti.min(pairs, (c - chunks + 1) * chunk)):
                                     boundaries.SmoothRings.block_sum(bv, bi, block, ball_count, ring_count, pair)
                         c = ti.atomic_add(sync[NEXT_GATHER], 1)
                     # A max is exact: the same bits whichever worker saw which ball.
