@@ -133,8 +133,9 @@ def timed_run(args) -> None:
           f"order {sim.reorderer.reorders} times ({'given shuffled' if args.shuffle else 'given in lattice order'})")
     print(f"per step {step_ms:.3f} ms (median of {chunks} chunks; best {best / args.steps * 1e3:.3f} ms) over "
           f"{args.steps} steps, {rebuilds} rebuilds")
-    print(f"  one direct launch of the step kernel (Python argument handling included; steps run as graph "
-          f"launches) {kernel_ms:.3f} ms, "
+    runs = "team launches" if sim.team else "graph launches"
+    print(f"  one direct launch of the one-step kernel (Python argument handling included; the timed steps ran as "
+          f"{runs}) {kernel_ms:.3f} ms, "
           f"one rebuild {rebuild_ms:.3f} ms (amortised {rebuild_ms * rebuilds / args.steps:.3f} ms/step)")
     device_mb = sim.device_bytes() / 2**20
     print(f"solver arrays: {device_mb:.1f} MB ({device_mb / n * 1e6 / 1024:.2f} GB per million balls); "
